@@ -1,0 +1,296 @@
+"""First contact of rotating robot parts with the inflated map (METHOD section 4).
+
+All functions are pure and vectorised over N pivots; heights are sampled by nearest cell
+(each cell is a flat-topped square column of side ``resolution``). Unknown (NaN) cells and
+cells outside the grid are treated as columns of unbounded height: they block.
+
+Angles are returned as floats per pivot: ``-inf`` when nothing is touched, ``+inf`` when the
+part already touches at the top of its range ("contact above the upper limit").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+_BIG = 1.0e3  # metres: height used for unknown / outside cells (a blocking column)
+
+
+@dataclass(frozen=True)
+class Grid:
+    """An inflated map for sampling: ``d`` (rows, cols), rows = y, cols = x."""
+
+    d: FloatArray
+    resolution: float
+    origin: tuple[float, float]
+
+    def lookup(self, row: NDArray[np.intp], col: NDArray[np.intp]) -> FloatArray:
+        """D at integer cells; +_BIG for unknown or outside cells. Any shape."""
+        rows, cols = self.d.shape
+        inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
+        v = self.d[np.where(inside, row, 0), np.where(inside, col, 0)]
+        return np.where(inside & ~np.isnan(v), v, _BIG)
+
+    def at(self, x: FloatArray, y: FloatArray) -> FloatArray:
+        """D at world points by nearest cell; NaN where unknown or outside. Any shape."""
+        col = np.rint((x - self.origin[0]) / self.resolution).astype(np.intp)
+        row = np.rint((y - self.origin[1]) / self.resolution).astype(np.intp)
+        rows, cols = self.d.shape
+        inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
+        v = self.d[np.where(inside, row, 0), np.where(inside, col, 0)]
+        return np.where(inside, v, np.nan)
+
+    def inside(self, x: FloatArray, y: FloatArray) -> NDArray[np.bool_]:
+        col = np.rint((x - self.origin[0]) / self.resolution)
+        row = np.rint((y - self.origin[1]) / self.resolution)
+        return (row >= 0) & (row < self.d.shape[0]) & (col >= 0) & (col < self.d.shape[1])
+
+
+# --------------------------------------------------------------------------------------------
+# 4.1: a segment rotating in a vertical plane
+
+
+def vertical_first_contact(
+    grid: Grid, pivots: FloatArray, direction: FloatArray, length: float, eps_u: float
+) -> FloatArray:
+    """Elevation of first contact of a segment lowered from above in a vertical plane.
+
+    pivots: (N, 3) world points P; direction: (2,) or (N, 2) unit horizontal vector of the
+    plane; the segment spans horizontal distances (eps_u, length] from P. Each cell is an
+    interval [u_in, u_out] of the ground track (exact ray-grid traversal). Returns (N,)
+    gamma* in radians (elevation, > 0 = tip above P), or -inf when no cell constrains.
+    """
+    p = np.asarray(pivots, dtype=np.float64).reshape(-1, 3)
+    n = p.shape[0]
+    d = np.broadcast_to(np.asarray(direction, dtype=np.float64), (n, 2))
+    h = grid.resolution
+    x0, y0 = grid.origin
+    k = np.arange(int(np.ceil(length / h)) + 2)
+    ts = [np.full((n, 1), eps_u), np.full((n, 1), length)]
+    for axis, org in ((0, x0), (1, y0)):
+        comp = d[:, axis]
+        pos = p[:, axis]
+        safe = np.where(np.abs(comp) < 1e-12, 1.0, comp)
+        cell = np.rint((pos - org) / h)
+        sgn = np.where(comp >= 0, 1.0, -1.0)
+        # boundaries between cells lie at org + (c + 0.5) h; the first one ahead of P:
+        first = cell + 0.5 * sgn
+        lines = org + (first[:, None] + sgn[:, None] * k[None, :]) * h
+        t = (lines - pos[:, None]) / safe[:, None]
+        t = np.where(np.abs(comp)[:, None] < 1e-12, np.inf, t)
+        ts.append(t)
+    t = np.sort(np.concatenate(ts, axis=1), axis=1)
+    t = np.clip(t, eps_u, length)
+    t_in, t_out = t[:, :-1], t[:, 1:]
+    valid = t_out > t_in + 1e-12
+    mid = 0.5 * (t_in + t_out)
+    col = np.rint((p[:, 0:1] + mid * d[:, 0:1] - x0) / h).astype(np.intp)
+    row = np.rint((p[:, 1:2] + mid * d[:, 1:2] - y0) / h).astype(np.intp)
+    delta = grid.lookup(row, col) - p[:, 2:3]
+    ll = length * length
+    reach = t_in * t_in + delta * delta <= ll
+    up = delta >= 0
+    g_up = np.where(reach, np.arctan2(delta, t_in), np.arccos(np.clip(t_in / length, -1, 1)))
+    u_star = np.minimum(t_out, np.sqrt(np.maximum(ll - delta * delta, 0.0)))
+    g_down = np.where(reach, np.arctan2(delta, u_star), -np.inf)
+    gamma = np.where(up, g_up, g_down)
+    gamma = np.where(valid, gamma, -np.inf)
+    return np.asarray(gamma.max(axis=1), dtype=np.float64)
+
+
+# --------------------------------------------------------------------------------------------
+# 4.2 for the base: rolling the belly rectangle about the reference track
+
+
+def _window_cells(grid: Grid, centres: FloatArray, radius: float) -> tuple[FloatArray, ...]:
+    """Cells of a square window around each centre: rows, cols (N, C) and their centres."""
+    h = grid.resolution
+    w = int(np.ceil(radius / h)) + 1
+    off = np.arange(-w, w + 1)
+    dr, dc = np.meshgrid(off, off, indexing="ij")
+    r0 = np.rint((centres[:, 1] - grid.origin[1]) / h).astype(np.intp)
+    c0 = np.rint((centres[:, 0] - grid.origin[0]) / h).astype(np.intp)
+    rows = r0[:, None] + dr.ravel()[None, :]
+    cols = c0[:, None] + dc.ravel()[None, :]
+    return rows, cols, r0, c0
+
+
+def roll_first_contact(
+    grid: Grid,
+    p_ref: FloatArray,
+    axis: FloatArray,
+    side: FloatArray,
+    base_length: float,
+    width: float,
+    upper: FloatArray,
+    eps: float,
+) -> FloatArray:
+    """Elevation of the other side when the base, rolled about the reference track, first
+    touches (METHOD 4.2, Algorithm 1 line 4).
+
+    p_ref: (N, 3) the reference side's S2; axis: (N, 3) unit x_B (pitched heading, no roll);
+    side: (N,) unit horizontal vector (N, 3 with z = 0) from the reference track toward the
+    other side. The rotating body is the rectangle [0, base_length] along the axis by
+    [0, width] across (the belly and the other track). Elevation e is measured from ``side``
+    toward the upward normal; the body is lowered from ``upper`` (N,). Every cell is four
+    corner lines and a centre line (vertical), solid below D. Cells nearer than ``eps``
+    across the axis are skipped (the reference track's own contact).
+    Returns (N,) e*: -inf if nothing is touched, +inf if touching already at ``upper``.
+    """
+    p = np.asarray(p_ref, dtype=np.float64).reshape(-1, 3)
+    u = np.asarray(axis, dtype=np.float64).reshape(-1, 3)
+    v = np.asarray(side, dtype=np.float64).reshape(-1, 3)
+    nrm = np.cross(v, u)
+    nrm *= np.where(nrm[:, 2:3] < 0, -1.0, 1.0)
+    centre = p + 0.5 * base_length * u + 0.5 * width * v
+    radius = 0.5 * np.hypot(base_length, width) + grid.resolution
+    rows, cols, _, _ = _window_cells(grid, centre, radius)
+    dd = grid.lookup(rows, cols)  # (N, C)
+    h = grid.resolution
+    inset = 0.5 * h * (1.0 - 1e-6)
+    sub = np.array([[0.0, 0.0], [inset, inset], [inset, -inset], [-inset, inset], [-inset, -inset]])
+    xc = grid.origin[0] + cols * h
+    yc = grid.origin[1] + rows * h
+    lx = xc[..., None] + sub[:, 0] - p[:, 0, None, None]  # (N, C, 5)
+    ly = yc[..., None] + sub[:, 1] - p[:, 1, None, None]
+    vt = lx * v[:, 0, None, None] + ly * v[:, 1, None, None]
+    # at height z: a = a0 + (z - pz) u_z ; n = n0 + (z - pz) n_z
+    a0 = lx * u[:, 0, None, None] + ly * u[:, 1, None, None]
+    n0 = lx * nrm[:, 0, None, None] + ly * nrm[:, 1, None, None]
+    uz = u[:, 2, None, None]
+    nz = nrm[:, 2, None, None]
+    dz = (dd - p[:, 2, None])[..., None]  # top of the column relative to P
+    m = np.sqrt(np.maximum(width * width - vt * vt, 0.0))
+    # n(z) in [-m, m]  ->  dz in [(-m - n0)/nz, (m - n0)/nz]
+    z_hi = np.minimum(dz, (m - n0) / nz)
+    z_lo = (-m - n0) / nz
+    with np.errstate(divide="ignore", invalid="ignore"):
+        za1 = (0.0 - a0) / uz
+        za2 = (base_length - a0) / uz
+    flat = np.abs(uz) < 1e-12
+    a_ok = (a0 >= 0) & (a0 <= base_length)
+    za_lo = np.where(flat, np.where(a_ok, -np.inf, np.inf), np.minimum(za1, za2))
+    za_hi = np.where(flat, np.where(a_ok, np.inf, -np.inf), np.maximum(za1, za2))
+    top = np.minimum(z_hi, za_hi)
+    bottom = np.maximum(z_lo, za_lo)
+    ok = (vt > eps) & (vt <= width) & (top >= bottom)
+    e_hi = np.arctan2(n0 + top * nz, vt)
+    e_lo = np.arctan2(n0 + bottom * nz, vt)
+    up = np.asarray(upper, dtype=np.float64).reshape(-1)[:, None, None]
+    blocked = ok & (e_hi >= up) & (e_lo <= up)
+    swept = ok & (e_hi < up)
+    e = np.where(swept, e_hi, -np.inf).reshape(p.shape[0], -1).max(axis=1)
+    return np.where(blocked.reshape(p.shape[0], -1).any(axis=1), np.inf, e)
+
+
+# --------------------------------------------------------------------------------------------
+# 4.2 for flippers: a segment rotating in a tilted plane
+
+
+_PAIRS = np.array([(i, j) for i in range(5) for j in range(i + 1, 5)])
+
+
+def tilted_first_contact(
+    grid: Grid,
+    pivots: FloatArray,
+    e1: FloatArray,
+    e2: FloatArray,
+    length: float,
+    lower: FloatArray,
+    upper: FloatArray,
+) -> FloatArray:
+    """First contact angle of a segment rotating in the plane span(e1, e2) about its pivot.
+
+    The segment points along cos(a) e1 + sin(a) e2 and is lowered from ``upper`` to ``lower``
+    (N,). Each cell column (square x (-inf, D]) cuts the plane in a convex polygon; the first
+    contact is the largest polar angle of (polygon ∩ disc of radius ``length``), found from
+    the polygon's vertices and its edges' crossings with the rim, over all cells. The pivot's
+    own cell and its 8 neighbours are skipped (the pivot's neighbourhood).
+    pivots, e1, e2: (N, 3). Returns (N,) angles; -inf: no contact; +inf: touching at upper.
+    """
+    p = np.asarray(pivots, dtype=np.float64).reshape(-1, 3)
+    n = p.shape[0]
+    e1 = np.broadcast_to(np.asarray(e1, dtype=np.float64), (n, 3))
+    e2 = np.broadcast_to(np.asarray(e2, dtype=np.float64), (n, 3))
+    lower = np.broadcast_to(np.asarray(lower, dtype=np.float64), (n,))
+    upper = np.broadcast_to(np.asarray(upper, dtype=np.float64), (n,))
+    h = grid.resolution
+    rows, cols, r0, c0 = _window_cells(grid, p, length + h)
+    xc = grid.origin[0] + cols * h - p[:, 0:1]
+    yc = grid.origin[1] + rows * h - p[:, 1:2]
+    # conservative prefilter: the cell's centre is within the disc's ground shadow grown by
+    # one cell diagonal (support function over 8 directions)
+    ang = np.linspace(0, np.pi, 4, endpoint=False)
+    dirs = np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (4, 2), +- gives 8
+    m1 = e1[:, None, :2] * dirs[None, :, :]
+    m2 = e2[:, None, :2] * dirs[None, :, :]
+    reach = length * np.hypot(m1.sum(-1), m2.sum(-1)) + h * 0.75  # (N, 4)
+    proj = xc[:, :, None] * dirs[None, None, :, 0] + yc[:, :, None] * dirs[None, None, :, 1]
+    keep = (np.abs(proj) <= reach[:, None, :]).all(axis=2)
+    keep &= ~((np.abs(rows - r0[:, None]) <= 1) & (np.abs(cols - c0[:, None]) <= 1))
+    pi_, ci_ = np.nonzero(keep)
+    out = np.full(n, -np.inf)
+    if pi_.size == 0:
+        return out
+    dd = grid.lookup(rows[pi_, ci_], cols[pi_, ci_]) - p[pi_, 2]
+    cx, cy = xc[pi_, ci_], yc[pi_, ci_]
+    a1, a2 = e1[pi_], e2[pi_]
+    half = 0.5 * h
+    # half-planes A x <= b in plane coordinates x = (s cos a, s sin a): (M, 5, 2), (M, 5)
+    A = np.stack(
+        [
+            np.stack([-a1[:, 0], -a2[:, 0]], -1),
+            np.stack([a1[:, 0], a2[:, 0]], -1),
+            np.stack([-a1[:, 1], -a2[:, 1]], -1),
+            np.stack([a1[:, 1], a2[:, 1]], -1),
+            np.stack([a1[:, 2], a2[:, 2]], -1),
+        ],
+        axis=1,
+    )
+    b = np.stack([half - cx, cx + half, half - cy, cy + half, dd], axis=1)
+    tol = 1e-9
+    # vertices: pairwise intersections
+    Ai, Aj = A[:, _PAIRS[:, 0]], A[:, _PAIRS[:, 1]]
+    bi, bj = b[:, _PAIRS[:, 0]], b[:, _PAIRS[:, 1]]
+    det = Ai[..., 0] * Aj[..., 1] - Ai[..., 1] * Aj[..., 0]
+    good = np.abs(det) > 1e-12
+    sdet = np.where(good, det, 1.0)
+    vx = (bi * Aj[..., 1] - bj * Ai[..., 1]) / sdet
+    vy = (Ai[..., 0] * bj - Aj[..., 0] * bi) / sdet
+    vgood = good & (vx * vx + vy * vy <= length * length * (1 + 1e-12))
+    # rim crossings of each line
+    an = np.hypot(A[..., 0], A[..., 1])
+    lgood = an > 1e-12
+    san = np.where(lgood, an, 1.0)
+    d0 = b / san
+    x0 = A[..., 0] / san * d0
+    y0 = A[..., 1] / san * d0
+    rr = length * length - d0 * d0
+    cgood = lgood & (rr >= 0)
+    sq = np.sqrt(np.maximum(rr, 0.0))
+    tx, ty = -A[..., 1] / san, A[..., 0] / san
+    px = np.concatenate([vx, x0 + sq * tx, x0 - sq * tx], axis=1)  # (M, 20)
+    py = np.concatenate([vy, y0 + sq * ty, y0 - sq * ty], axis=1)
+    cand = np.concatenate([vgood, cgood, cgood], axis=1)
+    lhs = A[:, None, :, 0] * px[:, :, None] + A[:, None, :, 1] * py[:, :, None]
+    feas = (lhs <= b[:, None, :] + tol * (1 + np.abs(b[:, None, :]))).all(axis=2)
+    cand &= feas
+    centre = 0.5 * (lower + upper)[pi_]
+    rel = np.angle(np.exp(1j * (np.arctan2(py, px) - centre[:, None])))
+    hi_side = np.where(cand, rel, -np.inf).max(axis=1) > 0.5 * np.pi
+    lo_side = np.where(cand, rel, np.inf).min(axis=1) < -0.5 * np.pi
+    straddle = hi_side & lo_side
+    rel = np.where(straddle[:, None] & (rel < 0), rel + 2 * np.pi, rel)
+    tmax = np.where(cand, rel, -np.inf).max(axis=1)
+    tmin = np.where(cand, rel, np.inf).min(axis=1)
+    lo_r = (lower[pi_] - centre)
+    hi_r = (upper[pi_] - centre)
+    any_c = cand.any(axis=1)
+    blocked = any_c & (tmax >= hi_r) & (tmin <= hi_r)
+    swept = any_c & (tmax < hi_r) & (tmax >= lo_r)
+    val = np.where(blocked, np.inf, np.where(swept, tmax + centre, -np.inf))
+    np.maximum.at(out, pi_, val)
+    return out

@@ -1,0 +1,155 @@
+"""Pose and skeleton of the robot (METHOD sections 1 and 2), vectorised over configurations.
+
+A configuration vector ``q`` has ``NQ = 10`` entries, in this order:
+``ox, oy, oz`` (S_middle,2 = the robot frame's origin O, world metres), ``yaw, pitch, roll``
+(intrinsic Z-Y-X, pitch > 0 nose down, roll > 0 lifts the left side) and the flipper angles
+``alpha_l, alpha_r, beta_l, beta_r`` (tip-up positive at both ends, 0 = in line with the base).
+Arrays of configurations have shape (..., NQ).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from shared.robot import RobotModel
+
+FloatArray = NDArray[np.float64]
+
+NQ = 10
+OX, OY, OZ, YAW, PITCH, ROLL, ALPHA_L, ALPHA_R, BETA_L, BETA_R = range(NQ)
+FLIPPERS = (ALPHA_L, ALPHA_R, BETA_L, BETA_R)
+FLIPPER_NAMES = ("alpha_l", "alpha_r", "beta_l", "beta_r")
+
+# Body part labels of sampled body points.
+LEFT_TRACK, RIGHT_TRACK, LEFT_FRONT, RIGHT_FRONT, LEFT_REAR, RIGHT_REAR, BELLY = range(7)
+LEFT_PARTS = (LEFT_TRACK, LEFT_FRONT, LEFT_REAR)
+RIGHT_PARTS = (RIGHT_TRACK, RIGHT_FRONT, RIGHT_REAR)
+
+
+def rotation(yaw: FloatArray, pitch: FloatArray, roll: FloatArray) -> FloatArray:
+    """R = Rz(yaw) Ry(pitch) Rx(roll); inputs of shape S, output (*S, 3, 3).
+
+    Columns are the body axes x_B, y_B, z_B in the world.
+    """
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cr, sr = np.cos(roll), np.sin(roll)
+    r = np.empty(np.shape(yaw) + (3, 3))
+    r[..., 0, 0] = cy * cp
+    r[..., 0, 1] = cy * sp * sr - sy * cr
+    r[..., 0, 2] = cy * sp * cr + sy * sr
+    r[..., 1, 0] = sy * cp
+    r[..., 1, 1] = sy * sp * sr + cy * cr
+    r[..., 1, 2] = sy * sp * cr - cy * sr
+    r[..., 2, 0] = -sp
+    r[..., 2, 1] = cp * sr
+    r[..., 2, 2] = cp * cr
+    return r
+
+
+@dataclass(frozen=True)
+class Skeleton:
+    """Skeleton points of configurations, each (..., 3) in the world frame."""
+
+    l2: FloatArray
+    r2: FloatArray
+    l1: FloatArray
+    r1: FloatArray
+    l0: FloatArray
+    r0: FloatArray
+    l3: FloatArray
+    r3: FloatArray
+    x_b: FloatArray
+    y_b: FloatArray
+    z_b: FloatArray
+
+
+def skeleton(q: FloatArray, robot: RobotModel) -> Skeleton:
+    """Skeleton points S_s0..S_s3 of configurations ``q`` (..., NQ)."""
+    g = robot.geometry
+    q = np.asarray(q, dtype=np.float64)
+    rot = rotation(q[..., YAW], q[..., PITCH], q[..., ROLL])
+    xb, yb, zb = rot[..., :, 0], rot[..., :, 1], rot[..., :, 2]
+    o = q[..., OX:OZ + 1]
+    half = 0.5 * g.track_separation
+    l2 = o + half * yb
+    r2 = o - half * yb
+    l1 = l2 + g.base_length * xb
+    r1 = r2 + g.base_length * xb
+
+    def front(p1: FloatArray, a: FloatArray) -> FloatArray:
+        return p1 + g.front_flipper_length * (np.cos(a)[..., None] * xb + np.sin(a)[..., None] * zb)
+
+    def rear(p2: FloatArray, b: FloatArray) -> FloatArray:
+        return p2 + g.rear_flipper_length * (-np.cos(b)[..., None] * xb + np.sin(b)[..., None] * zb)
+
+    return Skeleton(
+        l2=l2, r2=r2, l1=l1, r1=r1,
+        l0=front(l1, q[..., ALPHA_L]), r0=front(r1, q[..., ALPHA_R]),
+        l3=rear(l2, q[..., BETA_L]), r3=rear(r2, q[..., BETA_R]),
+        x_b=xb, y_b=yb, z_b=zb,
+    )
+
+
+@dataclass(frozen=True)
+class BodySampling:
+    """Where body points are sampled: fractions along each segment and over the belly."""
+
+    seg_t: FloatArray  # (ns,) in [0, 1] along tracks and flippers
+    belly_a: FloatArray  # (nb,) fraction along the base (S2 -> S1), interior grid
+    belly_b: FloatArray  # (nb,) fraction across (left -> right), interior grid
+
+    @staticmethod
+    def for_spacing(robot: RobotModel, spacing: float) -> BodySampling:
+        """Sample every segment and the belly at most ``spacing`` metres apart."""
+        g = robot.geometry
+        longest = max(g.base_length, g.front_flipper_length, g.rear_flipper_length)
+        ns = max(2, int(np.ceil(longest / spacing)) + 1)
+        na = max(2, int(np.ceil(g.base_length / spacing)) + 1)
+        nw = max(2, int(np.ceil(g.track_separation / spacing)) + 1)
+        a, b = np.meshgrid(np.linspace(0, 1, na), np.linspace(0, 1, nw)[1:-1], indexing="ij")
+        return BodySampling(np.linspace(0.0, 1.0, ns), a.ravel(), b.ravel())
+
+    def labels(self) -> NDArray[np.int8]:
+        ns, nb = len(self.seg_t), len(self.belly_a)
+        parts = [np.full(ns, p, np.int8) for p in range(6)] + [np.full(nb, BELLY, np.int8)]
+        return np.concatenate(parts)
+
+
+def body_points(sk: Skeleton, sampling: BodySampling) -> FloatArray:
+    """Sampled skeleton points of the whole body: shape (..., P, 3), P = 6 * ns + nb.
+
+    Order: left track, right track, left front, right front, left rear, right rear flipper,
+    belly (interior of the base rectangle); see ``BodySampling.labels``.
+    """
+    t = sampling.seg_t[:, None]
+
+    def seg(a: FloatArray, b: FloatArray) -> FloatArray:
+        return a[..., None, :] + t * (b - a)[..., None, :]
+
+    a = sampling.belly_a[:, None]
+    b = sampling.belly_b[:, None]
+    left = sk.l2[..., None, :] + a * (sk.l1 - sk.l2)[..., None, :]
+    right = sk.r2[..., None, :] + a * (sk.r1 - sk.r2)[..., None, :]
+    belly = left + b * (right - left)
+    return np.concatenate(
+        [
+            seg(sk.l2, sk.l1), seg(sk.r2, sk.r1),
+            seg(sk.l1, sk.l0), seg(sk.r1, sk.r0),
+            seg(sk.l2, sk.l3), seg(sk.r2, sk.r3),
+            belly,
+        ],
+        axis=-2,
+    )
+
+
+def origin_from_reference(
+    p_ref: FloatArray, side: int, yaw: FloatArray, pitch: FloatArray, roll: FloatArray,
+    robot: RobotModel,
+) -> FloatArray:
+    """O (S_middle,2) from the reference side's S2 (side +1 = left, -1 = right); (..., 3)."""
+    yb = rotation(yaw, pitch, roll)[..., :, 1]
+    return p_ref - side * 0.5 * robot.geometry.track_separation * yb
