@@ -148,21 +148,37 @@ def roll_first_contact(
     centre = p + 0.5 * base_length * u + 0.5 * width * v
     radius = 0.5 * np.hypot(base_length, width) + grid.resolution
     rows, cols, _, _ = _window_cells(grid, centre, radius)
-    dd = grid.lookup(rows, cols)  # (N, C)
     h = grid.resolution
+    xc = grid.origin[0] + cols * h - p[:, 0:1]
+    yc = grid.origin[1] + rows * h - p[:, 1:2]
+    # keep only cells whose square can lie under the rectangle's horizontal sweep
+    uh = u[:, :2] / np.maximum(np.linalg.norm(u[:, :2], axis=1, keepdims=True), 1e-12)
+    along = xc * uh[:, 0:1] + yc * uh[:, 1:2]
+    across = xc * v[:, 0:1] + yc * v[:, 1:2]
+    # a point at distance <= width from the axis shifts along the heading by <= width |u_z|
+    slack = width * np.abs(u[:, 2:3]) + h
+    keep = (
+        (along >= -slack)
+        & (along <= base_length + slack)
+        & (across >= eps - h)
+        & (across <= width + h)
+    )
+    pi_, ci_ = np.nonzero(keep)
+    n = p.shape[0]
+    if pi_.size == 0:
+        return np.full(n, -np.inf)
+    dd = grid.lookup(rows[pi_, ci_], cols[pi_, ci_])  # (M,)
     inset = 0.5 * h * (1.0 - 1e-6)
     sub = np.array([[0.0, 0.0], [inset, inset], [inset, -inset], [-inset, inset], [-inset, -inset]])
-    xc = grid.origin[0] + cols * h
-    yc = grid.origin[1] + rows * h
-    lx = xc[..., None] + sub[:, 0] - p[:, 0, None, None]  # (N, C, 5)
-    ly = yc[..., None] + sub[:, 1] - p[:, 1, None, None]
-    vt = lx * v[:, 0, None, None] + ly * v[:, 1, None, None]
+    lx = xc[pi_, ci_][:, None] + sub[:, 0]  # (M, 5)
+    ly = yc[pi_, ci_][:, None] + sub[:, 1]
+    vt = lx * v[pi_, 0, None] + ly * v[pi_, 1, None]
     # at height z: a = a0 + (z - pz) u_z ; n = n0 + (z - pz) n_z
-    a0 = lx * u[:, 0, None, None] + ly * u[:, 1, None, None]
-    n0 = lx * nrm[:, 0, None, None] + ly * nrm[:, 1, None, None]
-    uz = u[:, 2, None, None]
-    nz = nrm[:, 2, None, None]
-    dz = (dd - p[:, 2, None])[..., None]  # top of the column relative to P
+    a0 = lx * u[pi_, 0, None] + ly * u[pi_, 1, None]
+    n0 = lx * nrm[pi_, 0, None] + ly * nrm[pi_, 1, None]
+    uz = u[pi_, 2, None]
+    nz = nrm[pi_, 2, None]
+    dz = (dd - p[pi_, 2])[:, None]  # top of the column relative to P
     m = np.sqrt(np.maximum(width * width - vt * vt, 0.0))
     # n(z) in [-m, m]  ->  dz in [(-m - n0)/nz, (m - n0)/nz]
     z_hi = np.minimum(dz, (m - n0) / nz)
@@ -179,11 +195,13 @@ def roll_first_contact(
     ok = (vt > eps) & (vt <= width) & (top >= bottom)
     e_hi = np.arctan2(n0 + top * nz, vt)
     e_lo = np.arctan2(n0 + bottom * nz, vt)
-    up = np.asarray(upper, dtype=np.float64).reshape(-1)[:, None, None]
+    up = np.broadcast_to(np.asarray(upper, dtype=np.float64).reshape(-1), (n,))[pi_, None]
     blocked = ok & (e_hi >= up) & (e_lo <= up)
     swept = ok & (e_hi < up)
-    e = np.where(swept, e_hi, -np.inf).reshape(p.shape[0], -1).max(axis=1)
-    return np.where(blocked.reshape(p.shape[0], -1).any(axis=1), np.inf, e)
+    val = np.where(blocked, np.inf, np.where(swept, e_hi, -np.inf)).max(axis=1)
+    out = np.full(n, -np.inf)
+    np.maximum.at(out, pi_, val)
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -286,8 +304,8 @@ def tilted_first_contact(
     rel = np.where(straddle[:, None] & (rel < 0), rel + 2 * np.pi, rel)
     tmax = np.where(cand, rel, -np.inf).max(axis=1)
     tmin = np.where(cand, rel, np.inf).min(axis=1)
-    lo_r = (lower[pi_] - centre)
-    hi_r = (upper[pi_] - centre)
+    lo_r = lower[pi_] - centre
+    hi_r = upper[pi_] - centre
     any_c = cand.any(axis=1)
     blocked = any_c & (tmax >= hi_r) & (tmin <= hi_r)
     swept = any_c & (tmax < hi_r) & (tmax >= lo_r)

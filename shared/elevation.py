@@ -98,14 +98,18 @@ class ElevationMap:
         row = np.rint((np.asarray(y, dtype=np.float64) - self.origin[1]) / self.resolution)
         return row.astype(np.intp), col.astype(np.intp)
 
-    def contains(self, x: NDArray[np.floating] | float, y: NDArray[np.floating] | float) -> NDArray[np.bool_]:
+    def contains(
+        self, x: NDArray[np.floating] | float, y: NDArray[np.floating] | float
+    ) -> NDArray[np.bool_]:
         """True where the nearest cell of (x, y) is inside the grid."""
         row, col = self.cell_of(x, y)
         return (row >= 0) & (row < self.shape[0]) & (col >= 0) & (col < self.shape[1])
 
     def with_heights(self, heights: FloatArray, source: str | None = None) -> ElevationMap:
         """Same grid, other heights (e.g. the inflated map)."""
-        return ElevationMap(heights, self.resolution, self.origin, self.source if source is None else source)
+        return ElevationMap(
+            heights, self.resolution, self.origin, self.source if source is None else source
+        )
 
 
 def sample_nearest(

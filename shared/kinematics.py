@@ -73,7 +73,7 @@ def skeleton(q: FloatArray, robot: RobotModel) -> Skeleton:
     q = np.asarray(q, dtype=np.float64)
     rot = rotation(q[..., YAW], q[..., PITCH], q[..., ROLL])
     xb, yb, zb = rot[..., :, 0], rot[..., :, 1], rot[..., :, 2]
-    o = q[..., OX:OZ + 1]
+    o = q[..., OX : OZ + 1]
     half = 0.5 * g.track_separation
     l2 = o + half * yb
     r2 = o - half * yb
@@ -87,10 +87,17 @@ def skeleton(q: FloatArray, robot: RobotModel) -> Skeleton:
         return p2 + g.rear_flipper_length * (-np.cos(b)[..., None] * xb + np.sin(b)[..., None] * zb)
 
     return Skeleton(
-        l2=l2, r2=r2, l1=l1, r1=r1,
-        l0=front(l1, q[..., ALPHA_L]), r0=front(r1, q[..., ALPHA_R]),
-        l3=rear(l2, q[..., BETA_L]), r3=rear(r2, q[..., BETA_R]),
-        x_b=xb, y_b=yb, z_b=zb,
+        l2=l2,
+        r2=r2,
+        l1=l1,
+        r1=r1,
+        l0=front(l1, q[..., ALPHA_L]),
+        r0=front(r1, q[..., ALPHA_R]),
+        l3=rear(l2, q[..., BETA_L]),
+        r3=rear(r2, q[..., BETA_R]),
+        x_b=xb,
+        y_b=yb,
+        z_b=zb,
     )
 
 
@@ -103,13 +110,16 @@ class BodySampling:
     belly_b: FloatArray  # (nb,) fraction across (left -> right), interior grid
 
     @staticmethod
-    def for_spacing(robot: RobotModel, spacing: float) -> BodySampling:
-        """Sample every segment and the belly at most ``spacing`` metres apart."""
+    def for_spacing(
+        robot: RobotModel, spacing: float, belly_spacing: float | None = None
+    ) -> BodySampling:
+        """Sample segments at most ``spacing`` and the belly ``belly_spacing`` metres apart."""
         g = robot.geometry
+        bs = spacing if belly_spacing is None else belly_spacing
         longest = max(g.base_length, g.front_flipper_length, g.rear_flipper_length)
         ns = max(2, int(np.ceil(longest / spacing)) + 1)
-        na = max(2, int(np.ceil(g.base_length / spacing)) + 1)
-        nw = max(2, int(np.ceil(g.track_separation / spacing)) + 1)
+        na = max(2, int(np.ceil(g.base_length / bs)) + 1)
+        nw = max(2, int(np.ceil(g.track_separation / bs)) + 1)
         a, b = np.meshgrid(np.linspace(0, 1, na), np.linspace(0, 1, nw)[1:-1], indexing="ij")
         return BodySampling(np.linspace(0.0, 1.0, ns), a.ravel(), b.ravel())
 
@@ -137,9 +147,12 @@ def body_points(sk: Skeleton, sampling: BodySampling) -> FloatArray:
     belly = left + b * (right - left)
     return np.concatenate(
         [
-            seg(sk.l2, sk.l1), seg(sk.r2, sk.r1),
-            seg(sk.l1, sk.l0), seg(sk.r1, sk.r0),
-            seg(sk.l2, sk.l3), seg(sk.r2, sk.r3),
+            seg(sk.l2, sk.l1),
+            seg(sk.r2, sk.r1),
+            seg(sk.l1, sk.l0),
+            seg(sk.r1, sk.r0),
+            seg(sk.l2, sk.l3),
+            seg(sk.r2, sk.r3),
             belly,
         ],
         axis=-2,
@@ -147,7 +160,11 @@ def body_points(sk: Skeleton, sampling: BodySampling) -> FloatArray:
 
 
 def origin_from_reference(
-    p_ref: FloatArray, side: int, yaw: FloatArray, pitch: FloatArray, roll: FloatArray,
+    p_ref: FloatArray,
+    side: int,
+    yaw: FloatArray,
+    pitch: FloatArray,
+    roll: FloatArray,
     robot: RobotModel,
 ) -> FloatArray:
     """O (S_middle,2) from the reference side's S2 (side +1 = left, -1 = right); (..., 3)."""

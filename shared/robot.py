@@ -119,6 +119,7 @@ def robot_from_dict(data: dict[str, Any], where: str = "robot") -> RobotModel:
         return RobotModel.model_validate(data)
     except ValidationError as exc:
         problems = "; ".join(
-            f"{'.'.join(str(x) for x in err['loc']) or '(file)'}: {err['msg']}" for err in exc.errors()
+            f"{'.'.join(str(x) for x in err['loc']) or '(file)'}: {err['msg']}"
+            for err in exc.errors()
         )
         raise RobotFileError(f"{where}: {problems}") from None

@@ -1,0 +1,714 @@
+"""Path search over full configurations (METHOD sections 4 and 5).
+
+The paper's greedy step-by-step search, made complete enough to cross its own step: per step
+the reference side's S2 advances by ``step`` along the heading; pose candidates (height,
+pitch from contact and near the previous pitches, roll from contact) are generated once for
+the whole beam; flippers follow their first contact as fast as the flipper rate allows, or
+are held where they are; every candidate passes every check (``shared.checks``) before it may
+enter a beam of the best partial paths, at most one per (height, pitch) bucket. The search
+refuses, with the place and the check, only when no partial path can be extended.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from shared.checks import (
+    CHECKS,
+    CODE,
+    Assessment,
+    Checker,
+    PartEval,
+    cog_xy,
+    evaluate_base,
+    evaluate_flipper,
+)
+from shared.contact import Grid, roll_first_contact, tilted_first_contact, vertical_first_contact
+from shared.elevation import ElevationMap
+from shared.kinematics import (
+    ALPHA_L,
+    ALPHA_R,
+    BETA_L,
+    BETA_R,
+    FLIPPERS,
+    NQ,
+    OX,
+    OY,
+    OZ,
+    PITCH,
+    ROLL,
+    YAW,
+    origin_from_reference,
+    rotation,
+    skeleton,
+)
+from shared.planner_config import PlannerConfig
+from shared.robot import RobotModel
+
+log = logging.getLogger(__name__)
+_PITCH_QUANTUM = math.radians(0.5)  # pitch candidates closer than this are one
+_HEIGHT_QUANTUM = 0.002  # m: height candidates closer than this are one
+
+FloatArray = NDArray[np.float64]
+
+
+class PlanInputError(ValueError):
+    """Start, goal or start configuration that cannot be planned from (bad input)."""
+
+
+@dataclass
+class Refusal:
+    """Why no valid path exists: where (arc length s and position) and the failed check."""
+
+    s: float
+    position: tuple[float, float]
+    check: str
+    message: str
+
+
+@dataclass
+class PlanResult:
+    """A valid path (``configurations`` (M, NQ)) or a refusal with the partial path."""
+
+    configurations: FloatArray
+    s: FloatArray
+    assessment: Assessment
+    heading: float
+    refusal: Refusal | None = None
+    stats: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.refusal is None
+
+
+@dataclass
+class _Beam:
+    q: FloatArray  # (B, NQ)
+    parent: NDArray[np.intp]  # (B,) index into the previous beam
+    cost: FloatArray  # (B,) configuration cost
+    total: FloatArray  # (B,) accumulated cost
+
+
+class Planner:
+    """Plans over one inflated map for one robot with one configuration."""
+
+    def __init__(self, inflated: ElevationMap, robot: RobotModel, cfg: PlannerConfig) -> None:
+        self.map = inflated
+        self.grid = Grid(np.asarray(inflated.heights), inflated.resolution, inflated.origin)
+        self.robot = robot
+        self.cfg = cfg
+        self.checker = Checker(self.grid, robot, cfg)
+        self.eps_u = inflated.resolution
+
+    # ----------------------------------------------------------------------------------------
+    def plan(
+        self,
+        start: tuple[float, float],
+        goal: tuple[float, float],
+        start_configuration: FloatArray | None = None,
+    ) -> PlanResult:
+        """Plan from S_middle,2 at ``start`` to the goal's projection on the heading."""
+        t0 = time.perf_counter()
+        sx, sy = _finite_point(start, "start")
+        gx, gy = _finite_point(goal, "goal")
+        dist = math.hypot(gx - sx, gy - sy)
+        if dist < 1e-6:
+            raise PlanInputError("goal equals start: nothing to plan")
+        for name, (px, py) in (("start", (sx, sy)), ("goal", (gx, gy))):
+            if not bool(self.grid.inside(np.array(px), np.array(py))):
+                raise PlanInputError(f"{name} ({px:.3f}, {py:.3f}) is outside the map")
+        d = np.array([(gx - sx) / dist, (gy - sy) / dist])
+        yaw = math.atan2(d[1], d[0])
+        ctx = _Leg(np.array([sx, sy]), d, yaw, dist)
+        s_values = list(np.arange(0.0, dist, self.cfg.step)) + [dist]
+        if len(s_values) > 1 and s_values[-1] - s_values[-2] < 1e-9:
+            s_values.pop(-2)
+
+        beams: list[_Beam] = []
+        if start_configuration is not None:
+            q0 = np.asarray(start_configuration, dtype=np.float64).reshape(1, NQ)
+            a0 = self.checker.assess(q0)
+            if a0.fail[0] != 0:
+                raise PlanInputError(
+                    f"start configuration fails the check {CHECKS[a0.fail[0] - 1]}"
+                )
+            s0 = float((q0[0, OX : OY + 1] - ctx.start) @ d)
+            s_values = [s0] + [s for s in s_values if s > s0 + 1e-9]
+            beams.append(_Beam(q0, np.array([-1]), a0.cost, a0.cost.copy()))
+        stats = {"steps": 0.0, "candidates": 0.0, "sweeps": 0.0}
+        for k, s in enumerate(s_values):
+            if k == 0 and beams:
+                continue
+            if time.perf_counter() - t0 > self.cfg.time_budget:
+                return self._refuse(beams, s_values, ctx, s, "time_budget", stats, t0)
+            prev = beams[-1] if beams else None
+            beam, worst, n_cand = self._step(ctx, s, prev, stats)
+            stats["steps"] += 1
+            if beam is None:
+                return self._refuse(beams, s_values, ctx, s, worst, stats, t0)
+            beams.append(beam)
+        return self._finish(beams, s_values, ctx, stats, t0)
+
+    # ----------------------------------------------------------------------------------------
+    def _step(
+        self, ctx: _Leg, s: float, prev: _Beam | None, stats: dict[str, float]
+    ) -> tuple[_Beam | None, str, int]:
+        poses, pose_fail = self._poses(ctx, s, prev)
+        worst = int(pose_fail.max()) if pose_fail.size else 0
+        poses = poses[pose_fail == 0]
+        if poses.shape[0] == 0:
+            return None, _name(worst or CODE["clearance"]), 0
+        base = evaluate_base(self.checker, poses)
+        bfail = _first_failure([p.fail for p in base])
+        if (bfail != 0).any():
+            worst = max(worst, int(bfail.max()))
+            keep = bfail == 0
+            poses, base = poses[keep], tuple(_take(p, keep) for p in base)
+        if poses.shape[0] == 0:
+            return None, _name(worst), 0
+        contacts, blocked = self._flipper_contacts(poses)
+        children, parent, pose_of, tfail = self._children(poses, contacts, blocked, prev)
+        if children.shape[0] == 0:
+            return None, _name(max(worst, int(tfail.max()) if tfail.size else 0)), 0
+        a = self._assess_children(poses, base, children, pose_of, tfail)
+        stats["candidates"] += children.shape[0]
+        good = np.nonzero(a.fail == 0)[0]
+        if good.size == 0:
+            return None, _name(max(worst, int(a.fail.max()))), children.shape[0]
+        beam = self._select(children, parent, a, good, prev, stats)
+        if beam is None:
+            return None, "sweep", children.shape[0]
+        return beam, "", children.shape[0]
+
+    def _assess_children(
+        self,
+        poses: FloatArray,
+        base: tuple[PartEval, PartEval, PartEval],
+        children: FloatArray,
+        pose_of: NDArray[np.intp],
+        tfail: NDArray[np.int16],
+    ) -> Assessment:
+        """Every configuration check of the children, from per-pose and per-flipper parts."""
+        ck = self.checker
+        left, right, belly = base
+        clear = np.minimum(np.minimum(left.clearance, right.clearance), belly.clearance)[pose_of]
+        sup_l = left.touch[pose_of].copy()
+        sup_r = right.touch[pose_of].copy()
+        sf = np.maximum(np.maximum(left.support, right.support), belly.support)[pose_of]
+        ffail = np.zeros(children.shape[0], np.int16)
+        for j, col in enumerate(FLIPPERS):
+            key = np.column_stack([pose_of, np.round(children[:, col], 9)])
+            uk, inv = np.unique(key, axis=0, return_inverse=True)
+            inv = inv.reshape(-1)
+            part = evaluate_flipper(ck, poses[uk[:, 0].astype(np.intp)], j, uk[:, 1])
+            clear = np.minimum(clear, part.clearance[inv])
+            ffail = np.where(ffail == 0, part.fail[inv], ffail).astype(np.int16)
+            if j in (0, 2):
+                sup_l |= part.touch[inv]
+            else:
+                sup_r |= part.touch[inv]
+            sf = np.maximum(sf, part.support[inv])
+        margin = (sf - cog_xy(ck, poses)[pose_of] @ ck.dirs.T).min(axis=1)
+        fail = tfail.copy()
+        rng = ck.ranges(children)
+        for extra in (rng, ffail):
+            fail = np.where(fail == 0, extra, fail).astype(np.int16)
+        fail = np.where((fail == 0) & ~(sup_l & sup_r), CODE["support"], fail)
+        fail = np.where(
+            (fail == 0) & (margin < self.cfg.min_stability_margin), CODE["stability"], fail
+        ).astype(np.int16)
+        cost = ck.cost(poses)[pose_of]
+        return Assessment(fail, clear, sup_l, sup_r, margin, cost)
+
+    def _poses(
+        self, ctx: _Leg, s: float, prev: _Beam | None
+    ) -> tuple[FloatArray, NDArray[np.int16]]:
+        """Pose candidates (M, NQ; flipper angles NaN) and their failed check (0 = ok)."""
+        cfg, g, lim = self.cfg, self.robot.geometry, self.robot.limits
+        out_q: list[FloatArray] = []
+        out_f: list[NDArray[np.int16]] = []
+        left = np.array([-ctx.d[1], ctx.d[0]])
+        centre = ctx.start + s * ctx.d
+        for side in (1, -1):
+            ph = centre + side * 0.5 * g.track_separation * left
+            d_p = float(self.grid.at(np.array(ph[0]), np.array(ph[1])))
+            if not math.isfinite(d_p):
+                inside = bool(self.grid.inside(np.array(ph[0]), np.array(ph[1])))
+                code = CODE["unknown_cell"] if inside else CODE["outside_map"]
+                out_f.append(np.array([code], np.int16))
+                out_q.append(np.full((1, NQ), np.nan))
+                continue
+            zs = [d_p + k * cfg.height_step for k in range(cfg.height_samples)]
+            if prev is not None:
+                ref = skeleton(prev.q, self.robot)
+                zr = (ref.l2 if side == 1 else ref.r2)[:, 2]
+                zs.extend((zr[:, None] + np.asarray(cfg.height_offsets)[None, :]).ravel())
+            z = _dedup(np.asarray(zs), _HEIGHT_QUANTUM)
+            z = z[z >= d_p - cfg.tol]
+            if z.size == 0:
+                continue
+            piv = np.column_stack([np.full(z.size, ph[0]), np.full(z.size, ph[1]), z])
+            g1 = vertical_first_contact(self.grid, piv, ctx.d, g.base_length, self.eps_u)
+            g2 = vertical_first_contact(
+                self.grid, piv, ctx.d, g.base_length + g.front_flipper_length, self.eps_u
+            )
+            prev_p = np.unique(np.round(prev.q[:, PITCH], 4)) if prev is not None else None
+            zz: list[float] = []
+            pp: list[float] = []
+            for i in range(z.size):
+                cands = self._pitch_candidates(float(g1[i]), float(g2[i]), z[i] <= d_p + cfg.eps)
+                if prev_p is not None:
+                    offs = np.asarray(cfg.pitch_offsets)
+                    cands = np.concatenate(
+                        [
+                            cands,
+                            (prev_p[:, None] + offs[None, :]).ravel(),
+                            (prev_p[:, None] - offs[None, :]).ravel(),
+                        ]
+                    )
+                cands = _dedup(cands, _PITCH_QUANTUM)
+                cands = cands[(cands >= lim.pitch_min) & (cands <= lim.pitch_max)]
+                zz.extend([float(z[i])] * cands.size)
+                pp.extend(cands.tolist())
+            if not pp:
+                out_f.append(np.array([CODE["pitch_range"]], np.int16))
+                out_q.append(np.full((1, NQ), np.nan))
+                continue
+            zz_a, pp_a = np.asarray(zz), np.asarray(pp)
+            pre = self._prefilter(ctx, side, ph, d_p, zz_a, pp_a, prev)
+            if not (pre == 0).any():
+                out_f.append(pre)
+                out_q.append(np.full((pre.size, NQ), np.nan))
+                continue
+            keep = pre == 0
+            out_f.append(pre[~keep])
+            out_q.append(np.full(((~keep).sum(), NQ), np.nan))
+            q, f = self._roll(ctx, side, ph, zz_a[keep], pp_a[keep])
+            out_q.append(q)
+            out_f.append(f)
+        if not out_q:
+            return np.zeros((0, NQ)), np.zeros(0, np.int16)
+        q = np.concatenate(out_q)
+        f = np.concatenate(out_f)
+        # some parent must reach the pose within the per-step bounds (roll now known)
+        if prev is not None and (f == 0).any():
+            ok = np.nonzero(f == 0)[0]
+            cfg = self.cfg
+            reach = (
+                (np.abs(q[ok, None, PITCH] - prev.q[None, :, PITCH]) <= cfg.max_step_pitch + 1e-9)
+                & (np.abs(q[ok, None, ROLL] - prev.q[None, :, ROLL]) <= cfg.max_step_roll + 1e-9)
+                & (np.abs(q[ok, None, OZ] - prev.q[None, :, OZ]) <= cfg.max_step_height + 1e-9)
+            ).any(axis=1)
+            f[ok[~reach]] = CODE["step_roll"]
+        return q, f
+
+    def _prefilter(
+        self,
+        ctx: _Leg,
+        side: int,
+        ph: FloatArray,
+        d_p: float,
+        z: FloatArray,
+        pitch: FloatArray,
+        prev: _Beam | None,
+    ) -> NDArray[np.int16]:
+        """Cheap rejections before the roll is solved (roll-independent facts only):
+        the reference track (its line does not depend on the roll) must be free; a hovering
+        reference S2 must be within a flipper's reach of the ground; some parent must be
+        within the per-step pitch bound and, allowing for any roll, the height bound."""
+        cfg, g = self.cfg, self.robot.geometry
+        m = z.size
+        fail = np.zeros(m, np.int16)
+        t = self.checker.sampling.seg_t
+        xb = np.column_stack([np.cos(pitch) * ctx.d[0], np.cos(pitch) * ctx.d[1], -np.sin(pitch)])
+        pts = np.stack([np.full(m, ph[0]), np.full(m, ph[1]), z], axis=1)[:, None, :] + (
+            t[None, :, None] * g.base_length * xb[:, None, :]
+        )
+        gap = pts[..., 2] - self.grid.at(pts[..., 0], pts[..., 1])
+        fail = np.where(
+            np.nanmin(np.where(np.isnan(gap), np.inf, gap), axis=1) < -cfg.tol,
+            CODE["clearance"],
+            fail,
+        )
+        reach = max(g.front_flipper_length, g.rear_flipper_length) + cfg.eps
+        fail = np.where((fail == 0) & (z - d_p > reach), CODE["support"], fail)
+        if prev is not None:
+            dp = np.abs(pitch[:, None] - prev.q[None, :, PITCH]).min(axis=1)
+            fail = np.where(
+                (fail == 0) & (dp > cfg.max_step_pitch + 1e-9), CODE["step_pitch"], fail
+            )
+            slack = g.track_separation * math.sin(
+                max(abs(self.robot.limits.roll_min), abs(self.robot.limits.roll_max))
+            )
+            dz = np.abs(z[:, None] - prev.q[None, :, OZ]).min(axis=1)
+            fail = np.where(
+                (fail == 0) & (dz > cfg.max_step_height + slack), CODE["step_height"], fail
+            )
+        return fail.astype(np.int16)
+
+    def _pitch_candidates(self, g1: float, g2: float, on_surface: bool) -> FloatArray:
+        """Contact pitches: S2-S1 alone, and (on the surface) up to S2-S1-S0 held straight."""
+        lim = self.robot.limits
+        if g1 == -math.inf:
+            return np.array([lim.pitch_max])  # hangs nose down to its limit
+        if g1 == math.inf:
+            return np.zeros(0)
+        if not on_surface or g2 <= g1 or not math.isfinite(g2):
+            return np.array([-g1])
+        n = max(1, int(math.ceil((g2 - g1) / self.cfg.pitch_sample)))
+        return np.asarray(-np.linspace(g2, g1, n + 1))
+
+    def _roll(
+        self, ctx: _Leg, side: int, ph: FloatArray, z: FloatArray, pitch: FloatArray
+    ) -> tuple[FloatArray, NDArray[np.int16]]:
+        g, lim = self.robot.geometry, self.robot.limits
+        m = z.size
+        left3 = np.array([-ctx.d[1], ctx.d[0], 0.0])
+        axis = np.column_stack([np.cos(pitch) * ctx.d[0], np.cos(pitch) * ctx.d[1], -np.sin(pitch)])
+        toward = np.broadcast_to(-side * left3, (m, 3))
+        upper = (-lim.roll_min if side == 1 else lim.roll_max) * np.ones(m)
+        p_ref = np.column_stack([np.full(m, ph[0]), np.full(m, ph[1]), z])
+        e = roll_first_contact(
+            self.grid,
+            p_ref,
+            axis,
+            toward,
+            g.base_length,
+            g.track_separation,
+            upper,
+            2.0 * self.grid.resolution,
+        )
+        fail = np.zeros(m, np.int16)
+        fail = np.where(e == -np.inf, CODE["support"], fail)
+        fail = np.where(e == np.inf, CODE["roll_range"], fail).astype(np.int16)
+        roll = np.where(np.isfinite(e), -side * e, 0.0)
+        out = (roll < lim.roll_min - 1e-9) | (roll > lim.roll_max + 1e-9)
+        fail = np.where((fail == 0) & out, CODE["roll_range"], fail).astype(np.int16)
+        yaw = np.full(m, ctx.yaw)
+        o = origin_from_reference(p_ref, side, yaw, pitch, roll, self.robot)
+        q = np.full((m, NQ), np.nan)
+        q[:, OX : OZ + 1] = o
+        q[:, YAW], q[:, PITCH], q[:, ROLL] = yaw, pitch, roll
+        return q, fail
+
+    def _flipper_contacts(self, poses: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]]:
+        """First-contact flipper angles (M, 4) in the order alpha_l, alpha_r, beta_l, beta_r,
+        at their lower limit where nothing is touched; ``blocked`` (M, 4) where the flipper
+        touches already at its upper limit."""
+        g, lim = self.robot.geometry, self.robot.limits
+        m = poses.shape[0]
+        q = poses.copy()
+        q[:, list(FLIPPERS)] = 0.0
+        sk = skeleton(q, self.robot)
+        rot = rotation(q[:, YAW], q[:, PITCH], q[:, ROLL])
+        xb, zb = rot[:, :, 0], rot[:, :, 2]
+        out = np.empty((m, 4))
+        flat = np.abs(q[:, ROLL]) < 1e-12
+        heading = np.column_stack([np.cos(q[:, YAW]), np.sin(q[:, YAW])])
+        lo, hi = lim.flipper_min, lim.flipper_max
+        specs = (
+            (sk.l1, xb, g.front_flipper_length, 1.0),
+            (sk.r1, xb, g.front_flipper_length, 1.0),
+            (sk.l2, -xb, g.rear_flipper_length, -1.0),
+            (sk.r2, -xb, g.rear_flipper_length, -1.0),
+        )
+        for j, (piv, e1, length, sgn) in enumerate(specs):
+            ang = np.empty(m)
+            if flat.any():
+                gam = vertical_first_contact(
+                    self.grid, piv[flat], sgn * heading[flat], length, self.eps_u
+                )
+                # front: alpha = gamma + theta ; rear: beta = gamma - theta
+                theta = q[flat, PITCH]
+                a = gam + sgn * theta
+                gmax = hi - sgn * theta
+                a = np.where(gam >= gmax, np.inf, a)
+                ang[flat] = a
+            if (~flat).any():
+                nf = ~flat
+                ang[nf] = tilted_first_contact(
+                    self.grid,
+                    piv[nf],
+                    e1[nf],
+                    zb[nf],
+                    length,
+                    np.full(nf.sum(), lo),
+                    np.full(nf.sum(), hi),
+                )
+            out[:, j] = ang
+        blocked = out == np.inf
+        out = np.where(blocked, hi, out)
+        out = np.where(out < lo, lo, out)
+        return out, blocked
+
+    def _children(
+        self,
+        poses: FloatArray,
+        contacts: FloatArray,
+        blocked: NDArray[np.bool_],
+        prev: _Beam | None,
+    ) -> tuple[FloatArray, NDArray[np.intp], NDArray[np.intp], NDArray[np.int16]]:
+        """Children (C, NQ) of every (parent, pose, flipper variant): their parent and pose
+        indices and their failed transition or flipper check (0 = ok so far)."""
+        m = poses.shape[0]
+        fl = list(FLIPPERS)
+        pose_bad = blocked.any(axis=1)
+        if prev is None:
+            q = poses.copy()
+            q[:, fl] = contacts
+            fail = np.where(pose_bad, CODE["flipper_above_limit"], 0).astype(np.int16)
+            return q, np.full(m, -1, np.intp), np.arange(m), fail
+        b = prev.q.shape[0]
+        pi = np.repeat(np.arange(b), m)
+        mi = np.tile(np.arange(m), b)
+        qa = prev.q[pi]
+        qb = poses[mi].copy()
+        qb[:, fl] = qa[:, fl]
+        tfail = self.checker.transition(qa, qb)  # flipper change is 0 here: pose bounds only
+        keep = tfail == 0
+        pi, mi, qa = pi[keep], mi[keep], qa[keep]
+        if pi.size == 0:
+            return np.zeros((0, NQ)), np.zeros(0, np.intp), np.zeros(0, np.intp), tfail[~keep][:1]
+        rate = self.cfg.max_step_flipper(self.robot.limits.flipper_rate)
+        c = contacts[mi]
+        prev_f = qa[:, fl]
+        follow = np.clip(c, prev_f - rate, prev_f + rate)
+        follow_ok = follow >= c - 1e-9
+        hold_ok = prev_f >= c - 1e-9
+        variants = []
+        for front_hold, rear_hold in ((False, False), (True, False), (False, True), (True, True)):
+            hold = np.array([front_hold, front_hold, rear_hold, rear_hold])
+            ang = np.where(hold[None, :], prev_f, follow)
+            ok = np.where(hold[None, :], hold_ok, follow_ok).all(axis=1)
+            variants.append((ang, ok))
+        qs, ps, ms, fs = [], [], [], []
+        for ang, ok in variants:
+            q = poses[mi].copy()
+            q[:, fl] = ang
+            f = np.where(ok, 0, CODE["step_flipper"])
+            f = np.where(pose_bad[mi], CODE["flipper_above_limit"], f)
+            qs.append(q)
+            ps.append(pi)
+            ms.append(mi)
+            fs.append(f.astype(np.int16))
+        q, p_, m_, f_ = (np.concatenate(x) for x in (qs, ps, ms, fs))
+        # identical children (same pose and flippers from different parents): keep the one
+        # whose parent has the lowest accumulated cost
+        order = np.argsort(prev.total[p_], kind="stable")
+        key = np.column_stack([m_[order], np.round(q[order][:, fl], 9)])
+        _, first = np.unique(key, axis=0, return_index=True)
+        sel = order[np.sort(first)]
+        return q[sel], p_[sel], m_[sel], f_[sel]
+
+    def _select(
+        self,
+        children: FloatArray,
+        parent: NDArray[np.intp],
+        a: Assessment,
+        good: NDArray[np.intp],
+        prev: _Beam | None,
+        stats: dict[str, float],
+    ) -> _Beam | None:
+        """Best candidates, one per (height, pitch) bucket, each with a clean sweep."""
+        cfg = self.cfg
+        cost = a.cost[good]
+        roll = np.abs(children[good, ROLL])
+        if prev is not None:
+            dfl = np.abs(
+                children[good][:, list(FLIPPERS)] - prev.q[parent[good]][:, list(FLIPPERS)]
+            )
+            change = dfl.sum(axis=1)
+        else:
+            change = np.zeros(good.size)
+        # symmetric tie-breaks: cost, then |roll|, then flipper change
+        order = np.lexsort((np.round(change, 9), np.round(roll, 9), np.round(cost, 12)))
+        cand = good[order]
+        bucket = np.stack(
+            [
+                np.floor(children[cand, OZ] / cfg.bucket_height),
+                np.floor(children[cand, PITCH] / cfg.bucket_pitch),
+            ],
+            axis=1,
+        )
+        taken: set[tuple[float, float]] = set()
+        chosen: list[int] = []
+        pos = 0
+        limit_checks = 4 * cfg.beam_width
+        checked = 0
+        while len(chosen) < cfg.beam_width and pos < cand.size and checked < limit_checks:
+            batch: list[int] = []
+            seen: set[tuple[float, float]] = set()
+            while pos < cand.size and len(batch) < 2 * cfg.beam_width:
+                key = (float(bucket[pos, 0]), float(bucket[pos, 1]))
+                if key not in taken and key not in seen:
+                    batch.append(pos)
+                    seen.add(key)
+                pos += 1
+            if not batch:
+                break
+            idx = cand[np.asarray(batch)]
+            if prev is not None:
+                ok, _ = self.checker.sweep(prev.q[parent[idx]], children[idx])
+                checked += len(batch)
+                stats["sweeps"] += len(batch)
+            else:
+                ok = np.ones(len(batch), bool)
+            for j, p in enumerate(batch):
+                key = (float(bucket[p, 0]), float(bucket[p, 1]))
+                if ok[j] and key not in taken and len(chosen) < cfg.beam_width:
+                    taken.add(key)
+                    chosen.append(p)
+        if not chosen:
+            return None
+        sel = cand[np.asarray(chosen)]
+        costs = a.cost[sel]
+        tot = costs + (prev.total[parent[sel]] if prev is not None else 0.0)
+        return _Beam(
+            children[sel], parent[sel] if prev is not None else np.full(sel.size, -1), costs, tot
+        )
+
+    # ----------------------------------------------------------------------------------------
+    def _backtrack(self, beams: list[_Beam], last: int) -> FloatArray:
+        path = []
+        idx = last
+        for beam in reversed(beams):
+            path.append(beam.q[idx])
+            idx = int(beam.parent[idx])
+        return np.asarray(path[::-1])
+
+    def _result(
+        self,
+        beams: list[_Beam],
+        ctx: _Leg,
+        stats: dict[str, float],
+        t0: float,
+        refusal: Refusal | None,
+    ) -> PlanResult:
+        if beams:
+            best = int(np.argmin(beams[-1].total))
+            q = self._backtrack(beams, best)
+        else:
+            q = np.zeros((0, NQ))
+        a = (
+            self.checker.assess(q)
+            if q.shape[0]
+            else Assessment(
+                np.zeros(0, np.int16),
+                np.zeros(0),
+                np.zeros(0, bool),
+                np.zeros(0, bool),
+                np.zeros(0),
+                np.zeros(0),
+            )
+        )
+        s = (q[:, OX : OY + 1] - ctx.start) @ ctx.d if q.shape[0] else np.zeros(0)
+        stats = dict(stats)
+        stats["planning_time"] = time.perf_counter() - t0
+        return PlanResult(q, s, a, ctx.yaw, refusal, stats)
+
+    def _finish(
+        self,
+        beams: list[_Beam],
+        s_values: list[float],
+        ctx: _Leg,
+        stats: dict[str, float],
+        t0: float,
+    ) -> PlanResult:
+        res = self._result(beams, ctx, stats, t0, None)
+        # defence in depth: the returned path must pass every check again, as a whole
+        bad = np.nonzero(res.assessment.fail)[0]
+        if bad.size:
+            i = int(bad[0])
+            raise AssertionError(
+                f"internal: configuration {i} fails {CHECKS[res.assessment.fail[i] - 1]}"
+            )
+        if res.configurations.shape[0] > 1:
+            qa, qb = res.configurations[:-1], res.configurations[1:]
+            tf = self.checker.transition(qa, qb)
+            ok, _ = self.checker.sweep(qa, qb)
+            if (tf != 0).any() or not ok.all():
+                raise AssertionError("internal: the chosen path fails a transition check")
+        return res
+
+    def _refuse(
+        self,
+        beams: list[_Beam],
+        s_values: list[float],
+        ctx: _Leg,
+        s: float,
+        check: str,
+        stats: dict[str, float],
+        t0: float,
+    ) -> PlanResult:
+        pos = ctx.start + s * ctx.d
+        msg = (
+            f"no valid configuration at s = {s:.3f} m ({pos[0]:.3f}, {pos[1]:.3f}): "
+            f"every candidate failed, the furthest by the check '{check}'"
+        )
+        ref = Refusal(float(s), (float(pos[0]), float(pos[1])), check, msg)
+        return self._result(beams, ctx, stats, t0, ref)
+
+
+@dataclass(frozen=True)
+class _Leg:
+    start: FloatArray
+    d: FloatArray
+    yaw: float
+    length: float
+
+
+def _dedup(values: FloatArray, quantum: float) -> FloatArray:
+    """Sorted values with at most one per ``quantum`` bin, keeping original values (the
+    first listed wins, so contact values listed first are kept exactly)."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    v = v[np.isfinite(v)]
+    _, first = np.unique(np.floor(v / quantum + 0.5), return_index=True)
+    return np.sort(v[first])
+
+
+def _first_failure(fails: list[NDArray[np.int16]]) -> NDArray[np.int16]:
+    out = np.zeros_like(fails[0])
+    for f in fails:
+        out = np.where(out == 0, f, out)
+    return out.astype(np.int16)
+
+
+def _take(p: PartEval, keep: NDArray[np.bool_]) -> PartEval:
+    return PartEval(p.clearance[keep], p.fail[keep], p.touch[keep], p.support[keep])
+
+
+def _name(code: int) -> str:
+    return CHECKS[code - 1] if code > 0 else "clearance"
+
+
+def _deepest(codes: NDArray[np.int16]) -> int:
+    return int(codes.max())
+
+
+def _finite_point(p: tuple[float, float], name: str) -> tuple[float, float]:
+    try:
+        x, y = float(p[0]), float(p[1])
+    except (TypeError, ValueError, IndexError):
+        raise PlanInputError(f"{name} must be two numbers (x, y), got {p!r}") from None
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise PlanInputError(f"{name} must be finite, got ({x}, {y})")
+    return x, y
+
+
+__all__ = [
+    "Planner",
+    "PlanResult",
+    "Refusal",
+    "PlanInputError",
+    "ALPHA_L",
+    "ALPHA_R",
+    "BETA_L",
+    "BETA_R",
+]
