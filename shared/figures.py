@@ -47,13 +47,23 @@ DPI = 110
 TARGET_DRAWN = 12  # configurations drawn in the top and side views by default
 CROP_MARGIN = 0.35  # m around the path in the top view
 DEFAULT_TOL = 0.002  # m, METHOD section 3
+SIDE_RATIO = 0.17  # z range / s range the side view aims at (its panel's shape)
 
 LEFT_COLOUR = "tab:blue"
 RIGHT_COLOUR = "tab:orange"
 FAIL_COLOUR = "red"
 LIMIT_STYLE: dict[str, Any] = {"linestyle": "--", "linewidth": 1.0, "alpha": 0.8}
 PROGRESS_CMAP = "plasma"
-TERRAIN_CMAP = "gist_earth"
+_X_STYLE: dict[str, Any] = {
+    "marker": "X",
+    "color": FAIL_COLOUR,
+    "mec": "white",
+    "ms": 16,
+    "mew": 1.5,
+    "zorder": 6,
+}
+TERRAIN_CMAP = ("terrain", 0.25, 0.95)  # colormap and the part of it used (light, no blue)
+PROGRESS_RANGE = (0.0, 0.78)  # part of PROGRESS_CMAP used (no light yellow on light terrain)
 
 
 @dataclass(frozen=True)
@@ -103,9 +113,8 @@ def _support(c: dict[str, Any]) -> tuple[float, float]:
     sup = c.get("support")
     if not isinstance(sup, dict):
         return (math.nan, math.nan)
-    return tuple(  # type: ignore[return-value]
-        float(bool(sup[k])) if k in sup else math.nan for k in ("left", "right")
-    )
+    left, right = (float(bool(sup[k])) if k in sup else math.nan for k in ("left", "right"))
+    return (left, right)
 
 
 def configurations_to_q(configurations: Sequence[dict[str, Any]]) -> FloatArray:
@@ -211,8 +220,12 @@ def _footprint_segments(sk: Skeleton, i: int) -> tuple[list[FloatArray], list[Fl
     return body, flippers
 
 
+def _truncated(name: str, lo: float, hi: float) -> ListedColormap:
+    return ListedColormap(colormaps[name](np.linspace(lo, hi, 256)), name=f"{name}_{lo}_{hi}")
+
+
 def _draw_map(ax: Axes, fig: SubFigure, inflated: ElevationMap) -> None:
-    cmap = colormaps[TERRAIN_CMAP].with_extremes(bad="0.6")
+    cmap = _truncated(*TERRAIN_CMAP).with_extremes(bad="0.5")
     h = np.ma.masked_invalid(np.asarray(inflated.heights))
     im = ax.imshow(
         h,
@@ -233,7 +246,7 @@ def _draw_footprints(
         return
     s = series.s[drawn] if np.isfinite(series.s[drawn]).all() else drawn.astype(np.float64)
     norm = Normalize(float(s.min()), float(s.max()) if s.max() > s.min() else float(s.min()) + 1)
-    cmap = colormaps[PROGRESS_CMAP]
+    cmap = _truncated(PROGRESS_CMAP, *PROGRESS_RANGE)
     body: list[FloatArray] = []
     flip: list[FloatArray] = []
     body_c: list[Any] = []
@@ -245,9 +258,11 @@ def _draw_footprints(
         flip += f
         body_c += [colour] * len(b)
         flip_c += [colour] * len(f)
-    widths = [2.5, 2.5, 1.0, 1.0] * drawn.size
+    widths = [3.0, 3.0, 1.0, 1.0] * drawn.size
     ax.add_collection(LineCollection(body, colors=body_c, linewidths=widths, zorder=3))
-    ax.add_collection(LineCollection(flip, colors=flip_c, linewidths=1.6, zorder=3))
+    ax.add_collection(LineCollection(flip, colors=flip_c, linewidths=1.2, zorder=3))
+    tips = np.stack([f[1] for f in flip])  # flipper tips S0 / S3
+    ax.scatter(tips[:, 0], tips[:, 1], c=flip_c, s=9, zorder=4, label="flipper tips S0 / S3")
     mappable = ScalarMappable(norm=norm, cmap=cmap)
     cb = fig.colorbar(mappable, ax=ax, shrink=0.85, pad=0.01, fraction=0.04)
     cb.set_label("s of drawn footprint (m)")
@@ -289,17 +304,7 @@ def _draw_top(
         )
     _draw_footprints(ax, fig, sk, series, drawn)
     if fail_xy is not None:
-        ax.plot(
-            *fail_xy,
-            marker="X",
-            color=FAIL_COLOUR,
-            mec="white",
-            ms=16,
-            mew=1.5,
-            ls="none",
-            zorder=5,
-            label="refusal",
-        )
+        ax.plot(*fail_xy, ls="none", label="refusal", **_X_STYLE)
     pts = [mid] + [getattr(sk, a)[:, :2] for a in ("l0", "r0", "l3", "r3")]
     if fail_xy is not None:
         pts.append(fail_xy[None])
@@ -335,32 +340,30 @@ def _profile_s(series: _Series, frame: _Frame, sk: Skeleton, fail_s: float | Non
 
 def _draw_terrain_profiles(
     ax: Axes, inflated: ElevationMap, robot: RobotModel, frame: _Frame, s_range: FloatArray
-) -> None:
+) -> FloatArray:
+    """D sampled along the left and the right track lines (nearest cell, as the planner);
+    returns the sampled heights (finite ones) for the view's limits."""
     ds = 0.5 * inflated.resolution
     s = np.arange(s_range[0], s_range[1] + ds, ds)
     half = 0.5 * robot.geometry.track_separation
     d_l = _sample(inflated, frame.xy_of(s, +half))
     d_r = _sample(inflated, frame.xy_of(s, -half))
-    low = np.nanmin(np.concatenate([d_l, d_r])) if np.isfinite(d_l).any() else 0.0
-    ax.fill_between(s, np.fmax(d_l, d_r), low - 0.05, color="0.85", step="mid", zorder=0)
-    ax.step(
-        s, d_l, where="mid", color=LEFT_COLOUR, lw=1.3, alpha=0.9, label="D under left track line"
-    )
-    ax.step(
-        s,
-        d_r,
-        where="mid",
-        color=RIGHT_COLOUR,
-        lw=1.3,
-        ls="--",
-        alpha=0.9,
-        label="D under right track line",
-    )
+    ax.step(s, d_l, where="mid", color=LEFT_COLOUR, lw=2.4, alpha=0.6, label="D, left track line")
+    ax.step(s, d_r, where="mid", color=RIGHT_COLOUR, lw=1.2, ls="--", label="D, right track line")
+    ground = np.fmax(d_l, d_r)
+    ax.fill_between(s, ground, -1e3, color="0.88", step="mid", zorder=0)
+    both = np.concatenate([d_l, d_r])
+    return both[np.isfinite(both)]
 
 
 def _side_polyline(sk: Skeleton, frame: _Frame, i: int, side: str) -> tuple[FloatArray, FloatArray]:
     pts = np.stack([getattr(sk, f"{side}{k}")[i] for k in (3, 2, 1, 0)])
     return frame.s_of(pts[:, :2]), pts[:, 2]
+
+
+def _ramp(name: str, j: int, n: int) -> Any:
+    """Colour j of n from a sequential colormap, light (early) to dark (late)."""
+    return colormaps[name](0.35 + 0.65 * (j / max(n - 1, 1)))
 
 
 def _draw_side(
@@ -375,38 +378,49 @@ def _draw_side(
 ) -> None:
     fail_s = fail[0] if fail is not None else None
     s_range = _profile_s(series, frame, sk, fail_s)
-    _draw_terrain_profiles(ax, inflated, robot, frame, s_range)
+    z_seen = [_draw_terrain_profiles(ax, inflated, robot, frame, s_range)]
     for j, i in enumerate(drawn):
-        for side, colour, ls in (("l", LEFT_COLOUR, "-"), ("r", RIGHT_COLOUR, "--")):
+        last = j == drawn.size - 1
+        for side, cmap, ls, lw in (("l", "Blues", "-", 2.6), ("r", "Oranges", "--", 1.3)):
             s, z = _side_polyline(sk, frame, int(i), side)
-            label = None if j else f"{'left' if side == 'l' else 'right'} skeleton S3-S2-S1-S0"
-            ax.plot(s, z, color=colour, ls=ls, lw=1.6, marker="o", ms=2.5, label=label)
+            name = "left" if side == "l" else "right"
+            label = f"{name} skeleton S3-S2-S1-S0" if last else None
+            colour = _ramp(cmap, j, drawn.size)
+            z_seen.append(z)
+            # dots on the axles S2, S1 tell the base from the flippers
+            ax.plot(
+                s, z, color=colour, ls=ls, lw=lw, marker="o", ms=4, markevery=[1, 2], label=label
+            )
     if series.n:
-        ax.plot(
-            series.s, series.q[:, 2], color="black", lw=0.8, alpha=0.7, label="S_middle,2 height"
-        )
+        ax.plot(series.s, series.q[:, 2], color="black", lw=0.8, label="S_middle,2 height")
     if fail is not None and fail_s is not None:
         z_fail = _fail_height(inflated, series, fail[1])
         if z_fail is not None:
-            ax.plot(
-                fail_s,
-                z_fail,
-                marker="X",
-                color=FAIL_COLOUR,
-                mec="white",
-                ms=16,
-                mew=1.5,
-                ls="none",
-                zorder=5,
-                label="refusal",
-            )
-    ax.set_aspect("equal", adjustable="datalim")
+            ax.plot(fail_s, z_fail, ls="none", label="refusal", **_X_STYLE)
     ax.set_xlim(*s_range)
+    ax.set_ylim(*_side_zlim(s_range, np.concatenate(z_seen)))
+    ax.set_aspect("equal", adjustable="box")
     ax.set_xlabel("s along the heading (m)")
     ax.set_ylabel("z (m)")
-    ax.set_title("side view: D under the track lines, skeleton projected on (s, z)", fontsize=10)
+    ax.set_title(
+        "side view: D under the track lines and the skeleton projected on (s, z), "
+        "every k-th configuration (lighter = earlier)",
+        fontsize=10,
+    )
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="upper left", fontsize=8, framealpha=0.85, ncol=2)
+    ax.legend(loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=8, frameon=False)
+
+
+def _side_zlim(s_range: FloatArray, z: FloatArray) -> tuple[float, float]:
+    """z limits: the data plus a margin, stretched to about SIDE_RATIO of the s range so the
+    equal-aspect view fills its panel (the box adjusts the rest)."""
+    z = z[np.isfinite(z)]
+    lo, hi = (float(z.min()), float(z.max())) if z.size else (0.0, 0.1)
+    lo, hi = lo - 0.03, hi + 0.03
+    extra = SIDE_RATIO * float(s_range[1] - s_range[0]) - (hi - lo)
+    if extra > 0:  # a third below (ground), two thirds above (flippers, legend space)
+        lo, hi = lo - extra / 3, hi + 2 * extra / 3
+    return lo, hi
 
 
 def _fail_height(
@@ -446,17 +460,35 @@ def _plot_angles(ax: Axes, series: _Series, robot: RobotModel) -> None:
 
 
 def _plot_flippers(ax: Axes, series: _Series, robot: RobotModel) -> None:
-    for col, name, colour, ls in (
-        (6, "alpha_l (front left)", LEFT_COLOUR, "-"),
-        (7, "alpha_r (front right)", RIGHT_COLOUR, "-"),
-        (8, "beta_l (rear left)", LEFT_COLOUR, ":"),
-        (9, "beta_r (rear right)", RIGHT_COLOUR, ":"),
+    # left thick and pale under right thin, so equal angles on both sides stay visible
+    for col, name, colour, ls, lw in (
+        (6, "alpha_l (front left)", LEFT_COLOUR, "-", 2.6),
+        (7, "alpha_r (front right)", RIGHT_COLOUR, "-", 1.2),
+        (8, "beta_l (rear left)", LEFT_COLOUR, "-.", 2.6),
+        (9, "beta_r (rear right)", RIGHT_COLOUR, "-.", 1.2),
     ):
-        ax.plot(series.s, np.degrees(series.q[:, col]), color=colour, ls=ls, lw=1.5, label=name)
+        alpha = 0.6 if lw > 2 else 1.0
+        ax.plot(
+            series.s,
+            np.degrees(series.q[:, col]),
+            color=colour,
+            ls=ls,
+            lw=lw,
+            alpha=alpha,
+            label=name,
+        )
     for v in (robot.limits.flipper_min, robot.limits.flipper_max):
         ax.axhline(math.degrees(v), color="0.3", **LIMIT_STYLE)
     ax.set_ylabel("deg")
     ax.set_title("flipper angles (tip up > 0); limits dashed", fontsize=9)
+
+
+def _pad_ylim(ax: Axes, data: FloatArray, line: float, pad: float) -> None:
+    """y limits holding the data and a reference line with ``pad`` to spare."""
+    d = data[np.isfinite(data)]
+    lo = min(float(d.min()) if d.size else line, line) - pad
+    hi = max(float(d.max()) if d.size else line, line) + pad
+    ax.set_ylim(lo, hi)
 
 
 def _plot_clearance(ax: Axes, series: _Series, tol: float) -> None:
@@ -470,6 +502,7 @@ def _plot_clearance(ax: Axes, series: _Series, tol: float) -> None:
         label="clearance",
     )
     ax.axhline(-1e3 * tol, color=FAIL_COLOUR, label=f"-tol = {-1e3 * tol:.0f} mm", **LIMIT_STYLE)
+    _pad_ylim(ax, 1e3 * series.clearance, -1e3 * tol, 1.0)
     ax.set_ylabel("mm")
     ax.set_title("clearance: lowest body point above D", fontsize=9)
 
@@ -485,6 +518,7 @@ def _plot_margin(ax: Axes, series: _Series) -> None:
         label="stability margin",
     )
     ax.axhline(0.0, color=FAIL_COLOUR, label="0", **LIMIT_STYLE)
+    _pad_ylim(ax, 1e3 * series.margin, 0.0, 5.0)
     ax.set_ylabel("mm")
     ax.set_title("stability margin: CoG inside the support polygon by", fontsize=9)
 
@@ -500,7 +534,8 @@ def _plot_support(ax: Axes, series: _Series) -> None:
         data = np.ma.masked_invalid(series.support.T)  # rows: left, right
         cmap = ListedColormap(["#d9534f", "#5cb85c"]).with_extremes(bad="0.8")
         ax.pcolormesh(edges, [0.0, 1.0, 2.0], data, cmap=cmap, vmin=0, vmax=1)
-    ax.set_yticks([0.5, 1.5], ["left", "right"])
+        ax.axhline(1.0, color="white", lw=1.5)
+    ax.set_yticks([0.5, 1.5], ["left", "right"], fontsize=8)
     ax.set_ylim(0, 2)
     ax.invert_yaxis()
     ax.set_title("support (green = side touching, red = not)", fontsize=9)
@@ -510,7 +545,7 @@ def _plot_support(ax: Axes, series: _Series) -> None:
 def _draw_vs_s(
     subfig: SubFigure, series: _Series, robot: RobotModel, tol: float, fail_s: float | None
 ) -> None:
-    axes = subfig.subplots(5, 1, sharex=True, height_ratios=[1.0, 1.0, 0.8, 0.8, 0.35])
+    axes = subfig.subplots(5, 1, sharex=True, height_ratios=[1.0, 1.0, 0.8, 0.8, 0.45])
     _plot_angles(axes[0], series, robot)
     _plot_flippers(axes[1], series, robot)
     _plot_clearance(axes[2], series, tol)
@@ -533,7 +568,7 @@ def _draw_vs_s(
         )
         if fail_s is not None:
             axes[0].set_xlim(fail_s - 0.1, fail_s + 0.1)
-    else:
+    elif np.isfinite(series.s).any():
         s = series.s[np.isfinite(series.s)]
         lo = float(min(s.min(), fail_s if fail_s is not None else s.min()))
         hi = float(max(s.max(), fail_s if fail_s is not None else s.max()))
@@ -569,6 +604,13 @@ def _suptitle(
     return "\n".join(lines)
 
 
+def _subfigures(
+    parent: Figure | SubFigure, nrows: int, ncols: int, **kwargs: Any
+) -> list[SubFigure]:
+    subs = np.asarray(parent.subfigures(nrows, ncols, **kwargs), dtype=object).ravel()
+    return [cast(SubFigure, s) for s in subs]
+
+
 def build_figure(
     inflated: ElevationMap,
     robot: RobotModel,
@@ -591,13 +633,12 @@ def build_figure(
     fig = Figure(figsize=FIGSIZE, dpi=DPI, layout="constrained")
     head = _suptitle(title, series, drawn, refusal, fail_s)
     fig.suptitle(head, fontsize=12, color=FAIL_COLOUR if refusal is not None else "black")
-    subs = np.asarray(fig.subfigures(1, 2, width_ratios=[1.3, 1.0]), dtype=object).ravel()
-    left, right = cast(SubFigure, subs[0]), cast(SubFigure, subs[1])
-    ax_top, ax_side = left.subplots(2, 1, height_ratios=[1.35, 1.0])
-    _draw_top(ax_top, left, inflated, sk, series, drawn, fail_xy)
-    fail = (fail_s, fail_xy) if fail_s is not None else None
-    _draw_side(ax_side, inflated, robot, sk, series, frame, drawn, fail)
+    upper, lower = _subfigures(fig, 2, 1, height_ratios=[0.66, 0.34])
+    left, right = _subfigures(upper, 1, 2, width_ratios=[1.15, 1.0])
+    _draw_top(left.subplots(), left, inflated, sk, series, drawn, fail_xy)
     _draw_vs_s(right, series, robot, tol, fail_s)
+    fail = (fail_s, fail_xy) if fail_s is not None else None
+    _draw_side(lower.subplots(), inflated, robot, sk, series, frame, drawn, fail)
     return fig
 
 

@@ -54,6 +54,7 @@ from shared.robot import RobotModel
 log = logging.getLogger(__name__)
 _PITCH_QUANTUM = math.radians(0.5)  # pitch candidates closer than this are one
 _HEIGHT_QUANTUM = 0.002  # m: height candidates closer than this are one
+_FLIPPER_OFFSETS = tuple(math.radians(d) for d in (10.0, 20.0, -10.0, -20.0))
 
 FloatArray = NDArray[np.float64]
 
@@ -173,19 +174,52 @@ class Planner:
             poses, base = poses[keep], tuple(_take(p, keep) for p in base)
         if poses.shape[0] == 0:
             return None, _name(worst), 0
-        contacts, blocked = self._flipper_contacts(poses)
-        children, parent, pose_of, tfail = self._children(poses, contacts, blocked, prev)
-        if children.shape[0] == 0:
-            return None, _name(max(worst, int(tfail.max()) if tfail.size else 0)), 0
-        a = self._assess_children(poses, base, children, pose_of, tfail)
-        stats["candidates"] += children.shape[0]
-        good = np.nonzero(a.fail == 0)[0]
-        if good.size == 0:
-            return None, _name(max(worst, int(a.fail.max()))), children.shape[0]
-        beam = self._select(children, parent, a, good, prev, stats)
-        if beam is None:
-            return None, "sweep", children.shape[0]
-        return beam, "", children.shape[0]
+        # children's cost is their pose's cost and each beam bucket holds one pose: place the
+        # flippers of the cheapest poses first and stop as soon as the beam is full
+        pcost = self.checker.cost(poses)
+        order = np.lexsort((np.round(np.abs(poses[:, ROLL]), 9), np.round(pcost, 12)))
+        # the cheapest pose of each bucket first, the others only if those fail
+        keys = np.stack(
+            [
+                np.floor(poses[order, OZ] / self.cfg.bucket_height),
+                np.floor(poses[order, PITCH] / self.cfg.bucket_pitch),
+            ],
+            axis=1,
+        )
+        _, first = np.unique(keys, axis=0, return_index=True)
+        lead = np.zeros(order.size, bool)
+        lead[first] = True
+        order = np.concatenate([order[lead], order[~lead]])
+        sel = _Selection()
+        n_children = 0
+        size = self.cfg.beam_width
+        start = 0
+        while start < order.size and len(sel.q) < self.cfg.beam_width:
+            idx = order[start : start + size]
+            start += size
+            size *= 2
+            sub = poses[idx]
+            sub_base = tuple(_take_idx(p, idx) for p in base)
+            contacts, blocked = self._flipper_contacts(sub)
+            children, parent, pose_of, tfail = self._children(sub, contacts, blocked, prev)
+            if children.shape[0] == 0:
+                worst = max(worst, int(tfail.max()) if tfail.size else 0)
+                continue
+            a = self._assess_children(sub, sub_base, children, pose_of, tfail)
+            n_children += children.shape[0]
+            good = np.nonzero(a.fail == 0)[0]
+            if good.size == 0:
+                worst = max(worst, int(a.fail.max()))
+                continue
+            self._select(sel, children, parent, a, good, prev, stats)
+        stats["candidates"] += n_children
+        if not sel.q:
+            return None, _name(worst) if sel.sweep_failed == 0 else "sweep", n_children
+        q = np.asarray(sel.q)
+        costs = np.asarray(sel.cost)
+        par = np.asarray(sel.parent, dtype=np.intp)
+        tot = costs + (prev.total[par] if prev is not None else 0.0)
+        return _Beam(q, par, costs, tot), "", n_children
 
     def _assess_children(
         self,
@@ -477,17 +511,25 @@ class Planner:
         if pi.size == 0:
             return np.zeros((0, NQ)), np.zeros(0, np.intp), np.zeros(0, np.intp), tfail[~keep][:1]
         rate = self.cfg.max_step_flipper(self.robot.limits.flipper_rate)
+        hi = self.robot.limits.flipper_max
         c = contacts[mi]
         prev_f = qa[:, fl]
-        follow = np.clip(c, prev_f - rate, prev_f + rate)
-        follow_ok = follow >= c - 1e-9
-        hold_ok = prev_f >= c - 1e-9
+        # per flipper: follow the contact at the rate limit, hold, or move +-10 / +-20 deg
+        # (METHOD 5: raised above contact early, while other contacts support the robot)
+        options = [np.clip(c, prev_f - rate, prev_f + rate), prev_f]
+        for delta in _FLIPPER_OFFSETS:
+            options.append(prev_f + delta)
+        opt = np.stack(options, axis=2)  # (C0, 4, V)
+        opt_ok = (opt >= c[:, :, None] - 1e-9) & (opt <= hi + 1e-9)
+        opt_ok &= np.abs(opt - prev_f[:, :, None]) <= rate + 1e-9
         variants = []
-        for front_hold, rear_hold in ((False, False), (True, False), (False, True), (True, True)):
-            hold = np.array([front_hold, front_hold, rear_hold, rear_hold])
-            ang = np.where(hold[None, :], prev_f, follow)
-            ok = np.where(hold[None, :], hold_ok, follow_ok).all(axis=1)
-            variants.append((ang, ok))
+        nv = opt.shape[2]
+        for vf in range(nv):
+            for vr in range(nv):
+                pick = np.array([vf, vf, vr, vr])
+                ang = opt[:, np.arange(4), pick]
+                ok = opt_ok[:, np.arange(4), pick].all(axis=1)
+                variants.append((ang, ok))
         qs, ps, ms, fs = [], [], [], []
         for ang, ok in variants:
             q = poses[mi].copy()
@@ -509,14 +551,16 @@ class Planner:
 
     def _select(
         self,
+        sel: _Selection,
         children: FloatArray,
         parent: NDArray[np.intp],
         a: Assessment,
         good: NDArray[np.intp],
         prev: _Beam | None,
         stats: dict[str, float],
-    ) -> _Beam | None:
-        """Best candidates, one per (height, pitch) bucket, each with a clean sweep."""
+    ) -> None:
+        """Add the best candidates to ``sel``: one per (height, pitch) bucket, each with a
+        clean sweep from its parent, until the beam is full."""
         cfg = self.cfg
         cost = a.cost[good]
         roll = np.abs(children[good, ROLL])
@@ -537,17 +581,13 @@ class Planner:
             ],
             axis=1,
         )
-        taken: set[tuple[float, float]] = set()
-        chosen: list[int] = []
         pos = 0
-        limit_checks = 4 * cfg.beam_width
-        checked = 0
-        while len(chosen) < cfg.beam_width and pos < cand.size and checked < limit_checks:
+        while len(sel.q) < cfg.beam_width and pos < cand.size:
             batch: list[int] = []
             seen: set[tuple[float, float]] = set()
             while pos < cand.size and len(batch) < 2 * cfg.beam_width:
                 key = (float(bucket[pos, 0]), float(bucket[pos, 1]))
-                if key not in taken and key not in seen:
+                if key not in sel.taken and key not in seen:
                     batch.append(pos)
                     seen.add(key)
                 pos += 1
@@ -556,23 +596,18 @@ class Planner:
             idx = cand[np.asarray(batch)]
             if prev is not None:
                 ok, _ = self.checker.sweep(prev.q[parent[idx]], children[idx])
-                checked += len(batch)
                 stats["sweeps"] += len(batch)
             else:
                 ok = np.ones(len(batch), bool)
+            sel.sweep_failed += int((~ok).sum())
             for j, p in enumerate(batch):
                 key = (float(bucket[p, 0]), float(bucket[p, 1]))
-                if ok[j] and key not in taken and len(chosen) < cfg.beam_width:
-                    taken.add(key)
-                    chosen.append(p)
-        if not chosen:
-            return None
-        sel = cand[np.asarray(chosen)]
-        costs = a.cost[sel]
-        tot = costs + (prev.total[parent[sel]] if prev is not None else 0.0)
-        return _Beam(
-            children[sel], parent[sel] if prev is not None else np.full(sel.size, -1), costs, tot
-        )
+                if ok[j] and key not in sel.taken and len(sel.q) < cfg.beam_width:
+                    sel.taken.add(key)
+                    c = int(cand[p])
+                    sel.q.append(children[c])
+                    sel.parent.append(int(parent[c]))
+                    sel.cost.append(float(a.cost[c]))
 
     # ----------------------------------------------------------------------------------------
     def _backtrack(self, beams: list[_Beam], last: int) -> FloatArray:
@@ -656,6 +691,17 @@ class Planner:
         return self._result(beams, ctx, stats, t0, ref)
 
 
+@dataclass
+class _Selection:
+    """The beam being filled during one step."""
+
+    q: list[FloatArray] = field(default_factory=list)
+    parent: list[int] = field(default_factory=list)
+    cost: list[float] = field(default_factory=list)
+    taken: set[tuple[float, float]] = field(default_factory=set)
+    sweep_failed: int = 0
+
+
 @dataclass(frozen=True)
 class _Leg:
     start: FloatArray
@@ -682,6 +728,10 @@ def _first_failure(fails: list[NDArray[np.int16]]) -> NDArray[np.int16]:
 
 def _take(p: PartEval, keep: NDArray[np.bool_]) -> PartEval:
     return PartEval(p.clearance[keep], p.fail[keep], p.touch[keep], p.support[keep])
+
+
+def _take_idx(p: PartEval, idx: NDArray[np.intp]) -> PartEval:
+    return PartEval(p.clearance[idx], p.fail[idx], p.touch[idx], p.support[idx])
 
 
 def _name(code: int) -> str:
