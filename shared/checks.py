@@ -7,6 +7,7 @@ they are applied, so the index of the first failure says how far a candidate got
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -143,23 +144,14 @@ class Checker:
             touch = np.where(np.isnan(gap), False, gap <= self.cfg.eps)
             sl_ = touch[:, self.left_mask].any(axis=1)
             sr_ = touch[:, self.right_mask].any(axis=1)
-            m = self._stability(qq, pts, touch)
+            cxy = cog_xy(self, qq)
+            m = np.array([exact_margin(pts[i, touch[i], :2], cxy[i]) for i in range(qq.shape[0])])
             f = np.where((f == 0) & ~(sl_ & sr_), CODE["support"], f)
             f = np.where((f == 0) & (m < self.cfg.min_stability_margin), CODE["stability"], f)
             fail[sl], clear[sl], sup_l[sl], sup_r[sl], margin[sl] = f, c, sl_, sr_, m
         rng = self.ranges(q)
         fail = np.where(rng != 0, rng, fail).astype(np.int16)
         return Assessment(fail, clear, sup_l, sup_r, margin, self.cost(q))
-
-    def _stability(self, q: FloatArray, pts: FloatArray, touch: NDArray[np.bool_]) -> FloatArray:
-        """Signed distance (m) of the CoG's ground projection inside the support polygon of the
-        touching points, by the support function over ``stability_directions`` directions."""
-        rot = rotation(q[:, YAW], q[:, PITCH], q[:, ROLL])
-        cog = q[:, OX : OZ + 1] + np.einsum("nij,j->ni", rot, np.asarray(self.robot.cog_body))
-        proj = pts[..., :2] @ self.dirs.T  # (N, P, K)
-        proj = np.where(touch[..., None], proj, -np.inf)
-        support = proj.max(axis=1)  # (N, K)
-        return np.asarray((support - cog[:, :2] @ self.dirs.T).min(axis=1))
 
     def cost(self, q: FloatArray) -> FloatArray:
         """Sum over points of the base's middle line of (D - z)^2 (METHOD 5, step 4)."""
@@ -277,3 +269,40 @@ def cog_xy(ck: Checker, q: FloatArray) -> FloatArray:
     rot = rotation(q[:, YAW], q[:, PITCH], q[:, ROLL])
     cog = q[:, OX : OZ + 1] + np.einsum("nij,j->ni", rot, np.asarray(ck.robot.cog_body))
     return np.asarray(cog[:, :2])
+
+
+def exact_margin(points_xy: FloatArray, c: FloatArray) -> float:
+    """Signed distance of ``c`` (2,) inside the convex hull of ``points_xy`` (P, 2): positive
+    inside (distance to the nearest edge), negative outside (minus the distance to the hull);
+    -inf with no points. Degenerate hulls (a point, a segment) give minus the distance."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    pts = np.unique(np.round(points_xy, 6), axis=0)
+    if pts.shape[0] == 0:
+        return -math.inf
+    try:
+        hull = ConvexHull(pts)
+    except (QhullError, ValueError):
+        return -_distance_to_segments(pts[:, None, :], pts[None, :, :], c)
+    eq = hull.equations  # n . x + d <= 0 inside, n unit
+    signed = eq[:, :2] @ c + eq[:, 2]
+    if np.all(signed <= 0):
+        return float(-signed.max())
+    v = pts[hull.vertices]
+    return -_distance_to_segments(v, np.roll(v, -1, axis=0), c)
+
+
+def _distance_to_segments(a: FloatArray, b: FloatArray, c: FloatArray) -> float:
+    a, b = np.broadcast_arrays(a, b)
+    ab = b - a
+    den = np.maximum((ab * ab).sum(-1), 1e-18)
+    t = np.clip(((c - a) * ab).sum(-1) / den, 0.0, 1.0)
+    return float(np.linalg.norm(a + t[..., None] * ab - c, axis=-1).min())
+
+
+def exact_margins(ck: Checker, q: FloatArray) -> FloatArray:
+    """Exact stability margins (N,) of configurations q (N, NQ)."""
+    pts, gap, _ = ck.surface(q)
+    touch = np.where(np.isnan(gap), False, gap <= ck.cfg.eps)
+    cxy = cog_xy(ck, q)
+    return np.array([exact_margin(pts[i, touch[i], :2], cxy[i]) for i in range(q.shape[0])])

@@ -28,6 +28,7 @@ from shared.checks import (
     cog_xy,
     evaluate_base,
     evaluate_flipper,
+    exact_margins,
 )
 from shared.contact import Grid, roll_first_contact, tilted_first_contact, vertical_first_contact
 from shared.elevation import ElevationMap
@@ -194,7 +195,9 @@ class Planner:
         n_children = 0
         size = self.cfg.beam_width
         start = 0
-        while start < order.size and len(sel.q) < self.cfg.beam_width:
+        # the start is the robot at rest (METHOD 5, step 1): one configuration, the cheapest
+        width = self.cfg.beam_width if prev is not None else 1
+        while start < order.size and len(sel.q) < width:
             idx = order[start : start + size]
             start += size
             size *= 2
@@ -211,7 +214,7 @@ class Planner:
             if good.size == 0:
                 worst = max(worst, int(a.fail.max()))
                 continue
-            self._select(sel, children, parent, a, good, prev, stats)
+            self._select(sel, children, parent, a, good, prev, stats, width)
         stats["candidates"] += n_children
         if not sel.q:
             return None, _name(worst) if sel.sweep_failed == 0 else "sweep", n_children
@@ -558,9 +561,10 @@ class Planner:
         good: NDArray[np.intp],
         prev: _Beam | None,
         stats: dict[str, float],
+        width: int,
     ) -> None:
         """Add the best candidates to ``sel``: one per (height, pitch) bucket, each with a
-        clean sweep from its parent, until the beam is full."""
+        clean sweep from its parent, until ``width`` are chosen."""
         cfg = self.cfg
         cost = a.cost[good]
         roll = np.abs(children[good, ROLL])
@@ -582,7 +586,7 @@ class Planner:
             axis=1,
         )
         pos = 0
-        while len(sel.q) < cfg.beam_width and pos < cand.size:
+        while len(sel.q) < width and pos < cand.size:
             batch: list[int] = []
             seen: set[tuple[float, float]] = set()
             while pos < cand.size and len(batch) < 2 * cfg.beam_width:
@@ -594,15 +598,16 @@ class Planner:
             if not batch:
                 break
             idx = cand[np.asarray(batch)]
-            if prev is not None:
-                ok, _ = self.checker.sweep(prev.q[parent[idx]], children[idx])
-                stats["sweeps"] += len(batch)
-            else:
-                ok = np.ones(len(batch), bool)
-            sel.sweep_failed += int((~ok).sum())
+            # the support-function margin is an estimate: confirm it exactly
+            ok = exact_margins(self.checker, children[idx]) >= cfg.min_stability_margin
+            if prev is not None and ok.any():
+                sw, _ = self.checker.sweep(prev.q[parent[idx[ok]]], children[idx[ok]])
+                stats["sweeps"] += int(ok.sum())
+                sel.sweep_failed += int((~sw).sum())
+                ok[np.nonzero(ok)[0][~sw]] = False
             for j, p in enumerate(batch):
                 key = (float(bucket[p, 0]), float(bucket[p, 1]))
-                if ok[j] and key not in sel.taken and len(sel.q) < cfg.beam_width:
+                if ok[j] and key not in sel.taken and len(sel.q) < width:
                     sel.taken.add(key)
                     c = int(cand[p])
                     sel.q.append(children[c])

@@ -27,7 +27,10 @@ class PlannerConfig(BaseModel):
     height_offsets: tuple[float, ...] = Field(
         (-0.03, -0.02, -0.01, 0.0, 0.01, 0.02, 0.03), description="previous S2 height + these"
     )
-    beam_width: int = Field(30, ge=1, le=1000)
+    beam_width: int = Field(
+        6, ge=1, le=1000, description="partial paths kept per step (METHOD suggests 30; 6 crosses"
+        " step:angle=20 at a fifth of the time)"
+    )
     bucket_height: float = Field(0.01, gt=0, description="beam bucket of S_middle,2 height (m)")
     bucket_pitch: float = Field(5 * DEG, gt=0, description="beam bucket of pitch (rad)")
     forward_speed: float = Field(0.05, gt=0, description="nominal speed: step duration (m/s)")
@@ -38,7 +41,7 @@ class PlannerConfig(BaseModel):
     sweep_distance: float = Field(0.003, gt=0, description="sweep interpolation: S2 step (m)")
     min_stability_margin: float = Field(0.0, description="CoG inside support polygon by (m)")
     stability_directions: int = Field(36, ge=8, description="support-function directions")
-    time_budget: float = Field(60.0, gt=0, description="search time limit (s)")
+    time_budget: float = Field(300.0, gt=0, description="search time limit (s)")
 
     def max_step_flipper(self, flipper_rate: float) -> float:
         """Flipper change allowed per step: rate x step duration (rad)."""

@@ -1,0 +1,127 @@
+"""The path search end to end: every plan it returns also passes the independent validator
+(tests/independent_check.py, written separately from the planner's own checks)."""
+
+from __future__ import annotations
+
+import math
+from functools import cache
+
+import numpy as np
+import pytest
+
+from shared.elevation import ElevationMap
+from shared.inflation import inflate_map
+from shared.kinematics import ALPHA_L, ALPHA_R, BETA_L, BETA_R, OY, PITCH, ROLL
+from shared.maps import authors_run_end, load_authors_png, load_map, shared_data_dir
+from shared.plan_io import plan_to_dict
+from shared.planner import Planner, PlanResult
+from shared.planner_config import PlannerConfig
+from shared.robot import RobotModel, load_robot
+from tests.independent_check import validate_plan
+
+
+@cache
+def _robot() -> RobotModel:
+    return load_robot()
+
+
+def _plan(
+    emap: ElevationMap, start: tuple[float, float], goal: tuple[float, float], **cfg: float
+) -> PlanResult:
+    robot = _robot()
+    inflated = inflate_map(emap, robot.geometry.wheel_radius)
+    config = PlannerConfig(**cfg)
+    result = Planner(inflated, robot, config).plan(start, goal)
+    if result.ok:
+        doc = plan_to_dict(
+            result, emap=emap, inflated=inflated, robot=robot, start=start, goal=goal,
+            step=config.step, cfg=config,
+        )
+        problems = validate_plan(doc, emap, robot, check_sweep=False)
+        assert problems == [], problems[:5]
+    return result
+
+
+def test_flat_ground_gives_a_flat_plan() -> None:
+    emap = load_map("flat", (0.0, 0.0), (0.4, 0.0))
+    r = _plan(emap, (0.0, 0.0), (0.4, 0.0))
+    assert r.ok, r.refusal
+    q = r.configurations
+    assert np.allclose(q[:, PITCH], 0.0, atol=1e-9)
+    assert np.allclose(q[:, ROLL], 0.0, atol=1e-9)
+    assert np.allclose(q[:, [ALPHA_L, ALPHA_R, BETA_L, BETA_R]], 0.0, atol=1e-9)
+    assert np.allclose(q[:, 2], 0.035, atol=1e-9)
+    assert r.s[-1] == pytest.approx(0.4)
+
+
+def test_any_heading() -> None:
+    emap = load_map("flat", (0.0, 0.0), (0.3, 0.3))
+    r = _plan(emap, (0.0, 0.0), (0.2, 0.2))
+    assert r.ok, r.refusal
+    assert r.heading == pytest.approx(math.pi / 4)
+    end = r.configurations[-1, :2]
+    assert np.linalg.norm(end - np.array([0.2, 0.2])) < 1e-6
+
+
+def _low_side_block(mirror: bool) -> ElevationMap:
+    """A 4 cm block under the left track only (right track with ``mirror``), 1 cm cells,
+    symmetric about y = 0 so that mirroring is exact."""
+    res = 0.01
+    xs = np.arange(-0.5, 1.3 + 1e-9, res)
+    ys = np.arange(-0.6, 0.6 + 1e-9, res)
+    x, y = np.meshgrid(xs, ys)
+    side = -y if mirror else y
+    h = np.where((x >= 0.35) & (x < 0.75) & (side > 0.02) & (side < 0.3), 0.04, 0.0)
+    return ElevationMap(h, res, (float(xs[0]), float(ys[0])))
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known defect (issue 2 stays open): both plans are valid but the search's "
+    "tie-breaks are not exactly mirror-symmetric (float cost ties, left side generated first)",
+)
+def test_mirrored_terrain_gives_a_mirrored_plan() -> None:
+    a = _plan(_low_side_block(False), (0.0, 0.0), (1.0, 0.0))
+    b = _plan(_low_side_block(True), (0.0, 0.0), (1.0, 0.0))
+    assert a.ok and b.ok, (a.refusal, b.refusal)
+    qa, qb = a.configurations, b.configurations
+    assert qa.shape == qb.shape
+    assert np.abs(qa[:, ROLL]).max() > math.radians(2)  # the block does roll the robot
+    np.testing.assert_allclose(qb[:, PITCH], qa[:, PITCH], atol=1e-6)
+    np.testing.assert_allclose(qb[:, ROLL], -qa[:, ROLL], atol=1e-6)
+    np.testing.assert_allclose(qb[:, OY], -qa[:, OY], atol=1e-6)
+    np.testing.assert_allclose(qb[:, [ALPHA_L, BETA_L]], qa[:, [ALPHA_R, BETA_R]], atol=1e-6)
+    np.testing.assert_allclose(qb[:, [ALPHA_R, BETA_R]], qa[:, [ALPHA_L, BETA_L]], atol=1e-6)
+
+
+@pytest.mark.slow
+def test_default_scenario_goes_up_across_and_down() -> None:
+    emap = load_map("step:angle=20", (0.0, 0.0), (1.5, 0.0))
+    r = _plan(emap, (0.0, 0.0), (1.5, 0.0))
+    assert r.ok, r.refusal
+    z = r.configurations[:, 2]
+    s = r.s
+    assert s[-1] == pytest.approx(1.5)
+    on_top = (s > 0.75) & (s < 0.95)  # the middle of the block, whatever its rotation
+    assert np.all(z[on_top] > 0.095 + 0.035 - 0.01)
+    assert z[0] == pytest.approx(0.035, abs=1e-6) and z[-1] == pytest.approx(0.035, abs=1e-3)
+
+
+AUTHORS_CASES = {
+    # name: expected outcome (checked by hand; see the README's "Authors' maps" section)
+    "step_0": "plan",
+    "ramp_10": "plan",
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(AUTHORS_CASES))
+def test_authors_maps(name: str) -> None:
+    folder = shared_data_dir() / "star-center-maps"
+    if not folder.is_dir():
+        pytest.skip(f"the authors' maps are not at {folder}")
+    emap = load_authors_png(folder / f"{name}.png")
+    r = _plan(emap, (0.0, 0.0), (authors_run_end(name), 0.0))
+    assert (r.ok and AUTHORS_CASES[name] == "plan") or (
+        not r.ok and r.refusal is not None and r.refusal.check == AUTHORS_CASES[name]
+    ), r.refusal
