@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from independent_check import (
+from tests.independent_check import (
     BruteInflation,
     configuration_metrics,
     rotation,

@@ -1,0 +1,48 @@
+# Every target sets up .venv first (scripts/bootstrap.sh: quick when nothing changed).
+SHELL := /bin/bash
+.DEFAULT_GOAL := help
+
+VENV := .venv
+BIN := $(VENV)/bin
+DEMO := out/demo
+LINT_PATHS := shared services tests benchmarks
+TYPE_PATHS := shared services
+
+.PHONY: help bootstrap demo test lint format bench clean
+
+help:
+	@echo "make demo       plan over step:angle=20 and write $(DEMO)/plan.json and $(DEMO)/plan.png"
+	@echo "make test       ruff, mypy and the test suite"
+	@echo "make lint       ruff check, ruff format --check and mypy"
+	@echo "make format     ruff format"
+	@echo "make bench      run every benchmarks/bench_*.py"
+	@echo "make bootstrap  set up .venv (done by every target)"
+	@echo "make clean      remove out/ and the tool caches (not .venv)"
+
+bootstrap:
+	@scripts/bootstrap.sh
+
+demo: bootstrap
+	@mkdir -p $(DEMO)
+	$(BIN)/flipper plan step:angle=20 --start 0 0 --goal 1.5 0 \
+		--out $(DEMO)/plan.json --figure $(DEMO)/plan.png
+	@echo "demo: plan $(DEMO)/plan.json, figure $(DEMO)/plan.png"
+
+test: bootstrap
+	$(BIN)/ruff check $(LINT_PATHS) && $(BIN)/mypy $(TYPE_PATHS) && $(BIN)/pytest -q
+
+lint: bootstrap
+	$(BIN)/ruff check $(LINT_PATHS)
+	$(BIN)/ruff format --check $(LINT_PATHS)
+	$(BIN)/mypy $(TYPE_PATHS)
+
+format: bootstrap
+	$(BIN)/ruff format $(LINT_PATHS)
+
+bench: bootstrap
+	@set -e; for f in benchmarks/bench_*.py; do \
+		echo "== $$f"; $(BIN)/python "$$f"; \
+	done
+
+clean:
+	rm -rf out .pytest_cache .mypy_cache .ruff_cache
