@@ -34,7 +34,9 @@ def plan_one(name: str, cfg: PlannerConfig) -> tuple[float, float, float, str]:
     t2 = time.perf_counter()
     result = Planner(inflated, robot, cfg).plan((0.0, 0.0), (authors_run_end(name), 0.0))
     t3 = time.perf_counter()
-    outcome = "plan" if result.ok else f"refused ({result.refusal.check} at s={result.refusal.s:.3f})"
+    outcome = (
+        "plan" if result.ok else f"refused ({result.refusal.check} at s={result.refusal.s:.3f})"
+    )
     return t1 - t0, t2 - t1, t3 - t2, outcome
 
 
@@ -54,7 +56,10 @@ def main() -> int:
     print("|---|---|---|")
     print(f"| load step_20.png | {load * 1e3:.1f} ms | - |")
     print(f"| inflate 800x800 @ 3 mm | {infl * 1e3:.1f} ms | <= 40 ms |")
-    print(f"| plan step_20 (step 0.015 m): {outcome} | {plan:.2f} s | <= {TARGET_PLAN_S} s {verdict} |")
+    print(
+        f"| plan step_20 (step 0.015 m): {outcome} | {plan:.2f} s "
+        f"| <= {TARGET_PLAN_S} s {verdict} |"
+    )
     if args.all:
         names = sorted(p.stem for p in (shared_data_dir() / "star-center-maps").glob("*.png"))
         total = 0.0

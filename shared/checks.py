@@ -232,7 +232,7 @@ def _part_eval(ck: Checker, pts: FloatArray) -> PartEval:
     clear, fail = ck._clearance(gap, inside)
     touch = np.where(np.isnan(gap), False, gap <= ck.cfg.eps)
     proj = np.where(touch[..., None], pts[..., :2] @ ck.dirs.T, -np.inf)
-    return PartEval(clear, fail, touch.any(axis=1), proj.max(axis=1))
+    return PartEval(clear, fail, np.asarray(touch.any(axis=1)), proj.max(axis=1))
 
 
 def evaluate_base(ck: Checker, q: FloatArray) -> tuple[PartEval, PartEval, PartEval]:

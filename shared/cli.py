@@ -29,12 +29,13 @@ import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from pydantic import ValidationError
 
 from shared.elevation import ElevationMap, MapError
-from shared.maps import DEFAULT_GOAL, DEFAULT_START
+from shared.inflation import inflate_map
+from shared.maps import DEFAULT_GOAL, DEFAULT_START, load_map
 from shared.plan_io import (
     PlanFileError,
     configurations_to_dicts,
@@ -42,11 +43,9 @@ from shared.plan_io import (
     refusal_to_dict,
     write_json_atomic,
 )
+from shared.planner import PlanInputError, Planner, PlanResult
 from shared.planner_config import PlannerConfig
-from shared.robot import RobotFileError, RobotModel
-
-if TYPE_CHECKING:
-    from shared.planner import PlanResult
+from shared.robot import RobotFileError, RobotModel, load_robot
 
 log = logging.getLogger(__name__)
 
@@ -68,6 +67,7 @@ _BAD_INPUT: tuple[type[BaseException], ...] = (
     PlanFileError,
     ValidationError,
     OSError,
+    PlanInputError,
 )
 
 
@@ -238,14 +238,8 @@ class _Job:
 
 def _prepare(args: argparse.Namespace) -> _Job:
     """Every check that needs no planning, cheapest first; raises one of _BAD_INPUT."""
-    from shared.inflation import inflate_map
-    from shared.maps import load_map
-    from shared.robot import load_robot
-
     start = _point(args.start, "start")
     goal = _point(args.goal, "goal")
-    if args.step is not None and (not math.isfinite(args.step) or args.step <= 0.0):
-        raise BadInputError(f"--step must be a positive number of metres, got {args.step:g}")
     out = _output_path(args.out, "--out")
     figure = _output_path(args.figure, "--figure") if args.figure is not None else None
     if figure is not None and figure.resolve() == out.resolve():
@@ -297,8 +291,6 @@ def _write_figure(
 
 
 def _run_planner(job: _Job) -> PlanResult:
-    from shared.planner import Planner
-
     log.debug("planning with %s", job.cfg)
     return Planner(job.inflated, job.robot, job.cfg).plan(job.start, job.goal)
 
@@ -309,13 +301,11 @@ def _err(prog: str, message: str) -> None:
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
-    from shared.planner import PlanInputError
-
     prog = f"{PROG} plan"
     try:
         job = _prepare(args)
         result = _run_planner(job)
-    except _BAD_INPUT + (PlanInputError,) as exc:
+    except _BAD_INPUT as exc:
         if isinstance(exc, ValidationError):
             _err(prog, _format_validation(exc))
         elif isinstance(exc, OSError) and not str(exc):

@@ -105,7 +105,9 @@ def vertical_first_contact(
 # 4.2 for the base: rolling the belly rectangle about the reference track
 
 
-def _window_cells(grid: Grid, centres: FloatArray, radius: float) -> tuple[FloatArray, ...]:
+def _window_cells(
+    grid: Grid, centres: FloatArray, radius: float
+) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]:
     """Cells of a square window around each centre: rows, cols (N, C) and their centres."""
     h = grid.resolution
     w = int(np.ceil(radius / h)) + 1

@@ -172,7 +172,8 @@ class Planner:
         if (bfail != 0).any():
             worst = max(worst, int(bfail.max()))
             keep = bfail == 0
-            poses, base = poses[keep], tuple(_take(p, keep) for p in base)
+            poses = poses[keep]
+            base = (_take(base[0], keep), _take(base[1], keep), _take(base[2], keep))
         if poses.shape[0] == 0:
             return None, _name(worst), 0
         # children's cost is their pose's cost and each beam bucket holds one pose: place the
@@ -202,7 +203,7 @@ class Planner:
             start += size
             size *= 2
             sub = poses[idx]
-            sub_base = tuple(_take_idx(p, idx) for p in base)
+            sub_base = (_take_idx(base[0], idx), _take_idx(base[1], idx), _take_idx(base[2], idx))
             contacts, blocked = self._flipper_contacts(sub)
             children, parent, pose_of, tfail = self._children(sub, contacts, blocked, prev)
             if children.shape[0] == 0:
@@ -496,7 +497,7 @@ class Planner:
         indices and their failed transition or flipper check (0 = ok so far)."""
         m = poses.shape[0]
         fl = list(FLIPPERS)
-        pose_bad = blocked.any(axis=1)
+        pose_bad = np.asarray(blocked.any(axis=1), dtype=bool)
         if prev is None:
             q = poses.copy()
             q[:, fl] = contacts

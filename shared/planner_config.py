@@ -28,8 +28,11 @@ class PlannerConfig(BaseModel):
         (-0.03, -0.02, -0.01, 0.0, 0.01, 0.02, 0.03), description="previous S2 height + these"
     )
     beam_width: int = Field(
-        6, ge=1, le=1000, description="partial paths kept per step (METHOD suggests 30; 6 crosses"
-        " step:angle=20 at a fifth of the time)"
+        6,
+        ge=1,
+        le=1000,
+        description="partial paths kept per step (METHOD suggests 30; 6 crosses"
+        " step:angle=20 at a fifth of the time)",
     )
     bucket_height: float = Field(0.01, gt=0, description="beam bucket of S_middle,2 height (m)")
     bucket_pitch: float = Field(5 * DEG, gt=0, description="beam bucket of pitch (rad)")

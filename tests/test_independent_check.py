@@ -7,6 +7,9 @@ import math
 
 import numpy as np
 import pytest
+
+from shared.elevation import ElevationMap
+from shared.robot import load_robot
 from tests.independent_check import (
     BruteInflation,
     configuration_metrics,
@@ -14,9 +17,6 @@ from tests.independent_check import (
     support_margin,
     validate_plan,
 )
-
-from shared.elevation import ElevationMap
-from shared.robot import load_robot
 
 ROBOT = load_robot()
 R_WHEEL = ROBOT.geometry.wheel_radius  # 0.035
