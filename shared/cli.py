@@ -25,7 +25,6 @@ import os
 import secrets
 import sys
 import time
-import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,6 +45,7 @@ from shared.plan_io import (
 from shared.planner import PlanInputError, Planner, PlanResult
 from shared.planner_config import PlannerConfig
 from shared.robot import RobotFileError, RobotModel, load_robot
+from shared.toml_file import read_toml
 
 log = logging.getLogger(__name__)
 
@@ -191,16 +191,7 @@ def load_planner_config(path: Path | None) -> PlannerConfig:
     ``[planner]`` table); the defaults when ``path`` is None. BadInputError for any problem."""
     if path is None:
         return PlannerConfig.model_validate({})
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise BadInputError(f"config file {path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise BadInputError(f"config file {path}: cannot read it ({exc})") from None
-    try:
-        data: dict[str, Any] = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise BadInputError(f"config file {path}: not valid TOML ({exc})") from None
+    data = read_toml(path, "config file", BadInputError)
     if set(data) == {"planner"} and isinstance(data["planner"], dict):
         data = data["planner"]
     try:

@@ -35,7 +35,8 @@ from matplotlib.figure import Figure, SubFigure
 from numpy.typing import NDArray
 
 from shared.elevation import ElevationMap, sample_nearest
-from shared.kinematics import NQ, Skeleton, skeleton
+from shared.kinematics import Skeleton, skeleton
+from shared.plan_io import dicts_to_configurations
 from shared.robot import RobotModel
 
 log = logging.getLogger(__name__)
@@ -117,20 +118,8 @@ def _support(c: dict[str, Any]) -> tuple[float, float]:
     return (left, right)
 
 
-def configurations_to_q(configurations: Sequence[dict[str, Any]]) -> FloatArray:
-    """Configuration vectors (N, NQ) from plan dicts: O = midpoint of ``s_l2`` and ``s_r2``."""
-    q = np.zeros((len(configurations), NQ))
-    for i, c in enumerate(configurations):
-        o = 0.5 * (np.asarray(c["s_l2"], dtype=np.float64) + np.asarray(c["s_r2"], np.float64))
-        q[i, 0:3] = o
-        q[i, 3:] = [
-            float(c[k]) for k in ("yaw", "pitch", "roll", "alpha_l", "alpha_r", "beta_l", "beta_r")
-        ]
-    return q
-
-
 def _series(configurations: Sequence[dict[str, Any]]) -> _Series:
-    q = configurations_to_q(configurations)
+    q = dicts_to_configurations(configurations)
     s = np.array([_num(c, "s") for c in configurations], dtype=np.float64)
     clearance = np.array([_num(c, "clearance") for c in configurations], dtype=np.float64)
     margin = np.array([_num(c, "stability_margin") for c in configurations], dtype=np.float64)

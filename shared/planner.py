@@ -149,14 +149,14 @@ class Planner:
             if k == 0 and beams:
                 continue
             if time.perf_counter() - t0 > self.cfg.time_budget:
-                return self._refuse(beams, s_values, ctx, s, "time_budget", stats, t0)
+                return self._refuse(beams, ctx, s, "time_budget", stats, t0)
             prev = beams[-1] if beams else None
             beam, worst, n_cand = self._step(ctx, s, prev, stats)
             stats["steps"] += 1
             if beam is None:
-                return self._refuse(beams, s_values, ctx, s, worst, stats, t0)
+                return self._refuse(beams, ctx, s, worst, stats, t0)
             beams.append(beam)
-        return self._finish(beams, s_values, ctx, stats, t0)
+        return self._finish(beams, ctx, stats, t0)
 
     # ----------------------------------------------------------------------------------------
     def _step(
@@ -173,7 +173,7 @@ class Planner:
             worst = max(worst, int(bfail.max()))
             keep = bfail == 0
             poses = poses[keep]
-            base = (_take(base[0], keep), _take(base[1], keep), _take(base[2], keep))
+            base = (_subset(base[0], keep), _subset(base[1], keep), _subset(base[2], keep))
         if poses.shape[0] == 0:
             return None, _name(worst), 0
         # children's cost is their pose's cost and each beam bucket holds one pose: place the
@@ -203,7 +203,7 @@ class Planner:
             start += size
             size *= 2
             sub = poses[idx]
-            sub_base = (_take_idx(base[0], idx), _take_idx(base[1], idx), _take_idx(base[2], idx))
+            sub_base = (_subset(base[0], idx), _subset(base[1], idx), _subset(base[2], idx))
             contacts, blocked = self._flipper_contacts(sub)
             children, parent, pose_of, tfail = self._children(sub, contacts, blocked, prev)
             if children.shape[0] == 0:
@@ -657,7 +657,6 @@ class Planner:
     def _finish(
         self,
         beams: list[_Beam],
-        s_values: list[float],
         ctx: _Leg,
         stats: dict[str, float],
         t0: float,
@@ -681,7 +680,6 @@ class Planner:
     def _refuse(
         self,
         beams: list[_Beam],
-        s_values: list[float],
         ctx: _Leg,
         s: float,
         check: str,
@@ -732,20 +730,12 @@ def _first_failure(fails: list[NDArray[np.int16]]) -> NDArray[np.int16]:
     return out.astype(np.int16)
 
 
-def _take(p: PartEval, keep: NDArray[np.bool_]) -> PartEval:
-    return PartEval(p.clearance[keep], p.fail[keep], p.touch[keep], p.support[keep])
-
-
-def _take_idx(p: PartEval, idx: NDArray[np.intp]) -> PartEval:
-    return PartEval(p.clearance[idx], p.fail[idx], p.touch[idx], p.support[idx])
+def _subset(p: PartEval, sel: NDArray[np.bool_] | NDArray[np.intp]) -> PartEval:
+    return PartEval(p.clearance[sel], p.fail[sel], p.touch[sel], p.support[sel])
 
 
 def _name(code: int) -> str:
     return CHECKS[code - 1] if code > 0 else "clearance"
-
-
-def _deepest(codes: NDArray[np.int16]) -> int:
-    return int(codes.max())
 
 
 def _finite_point(p: tuple[float, float], name: str) -> tuple[float, float]:

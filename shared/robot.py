@@ -7,11 +7,12 @@ A different robot is a different file, never a code change.
 from __future__ import annotations
 
 import math
-import tomllib
 from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from shared.toml_file import read_toml
 
 DEFAULT_ROBOT_FILE = Path(__file__).with_name("robots") / "star_center.toml"
 
@@ -101,16 +102,7 @@ class RobotModel(_Section):
 def load_robot(path: str | Path | None = None) -> RobotModel:
     """Read and validate a robot TOML file (None: the built-in default robot)."""
     p = Path(path) if path is not None else DEFAULT_ROBOT_FILE
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise RobotFileError(f"robot file {p}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise RobotFileError(f"robot file {p}: cannot read it ({exc})") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise RobotFileError(f"robot file {p}: not valid TOML ({exc})") from None
+    data = read_toml(p, "robot file", RobotFileError)
     return robot_from_dict(data, str(p))
 
 

@@ -15,11 +15,11 @@ from shared.figures import (
     DPI,
     FIGSIZE,
     build_figure,
-    configurations_to_q,
     drawn_indices,
     plot_plan,
 )
 from shared.kinematics import skeleton
+from shared.plan_io import dicts_to_configurations
 from shared.robot import RobotModel, load_robot
 
 RES = 0.01
@@ -125,7 +125,7 @@ def test_empty_refusal_figure(tmp_path: Path, robot: RobotModel) -> None:
 
 def test_q_midpoint_reproduces_s_l2(robot: RobotModel) -> None:
     confs = hand_made(robot)
-    sk = skeleton(configurations_to_q(confs), robot)
+    sk = skeleton(dicts_to_configurations(confs), robot)
     np.testing.assert_allclose(sk.l2, [c["s_l2"] for c in confs], atol=1e-12)
     np.testing.assert_allclose(sk.r2, [c["s_r2"] for c in confs], atol=1e-12)
 
@@ -169,7 +169,7 @@ def test_diagonal_rolled_and_sparse_fields(tmp_path: Path, robot: RobotModel) ->
         for k in ("clearance", "stability_margin", "support"):
             del c[k]
         confs.append(c)
-    sk = skeleton(configurations_to_q(confs), robot)
+    sk = skeleton(dicts_to_configurations(confs), robot)
     np.testing.assert_allclose(sk.l2, [c["s_l2"] for c in confs], atol=1e-12)
     out = tmp_path / "diag.png"
     plot_plan(out, synthetic_map(), robot, confs, title="diagonal", every=1)
