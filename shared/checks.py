@@ -3,6 +3,12 @@
 Everything is vectorised over configurations ``q`` (N, NQ) and works on the inflated map.
 A failed check is reported by name (METHOD section 8); ``CHECKS`` is also the order in which
 they are applied, so the index of the first failure says how far a candidate got.
+
+The body is evaluated part by part, exactly over nearest-cell terrain: each track and flipper
+is a segment (``shared.contact.segment_gaps``: the minimum of z - D over the whole segment),
+the belly is a set of segments parallel to the tracks at most one cell apart. A part is
+touching where some point is within ``eps`` above D; the touching stretches' ends make the
+support polygon, whose exact margin (convex hull) decides static stability.
 """
 
 from __future__ import annotations
@@ -13,24 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from shared.contact import Grid
-from shared.kinematics import (
-    BELLY,
-    FLIPPERS,
-    LEFT_PARTS,
-    LEFT_TRACK,
-    OX,
-    OZ,
-    PITCH,
-    RIGHT_PARTS,
-    RIGHT_TRACK,
-    ROLL,
-    YAW,
-    BodySampling,
-    body_points,
-    rotation,
-    skeleton,
-)
+from shared.contact import Grid, SegmentGaps, segment_gaps
+from shared.kinematics import FLIPPERS, OX, OZ, PITCH, ROLL, YAW, Skeleton, rotation, skeleton
 from shared.planner_config import PlannerConfig
 from shared.robot import RobotModel
 
@@ -68,6 +58,30 @@ class Assessment:
     cost: FloatArray
 
 
+@dataclass(frozen=True)
+class PartEval:
+    """One body part of U configurations: clearance (U,), failed check (U,), touching (U,),
+    support function of its touching points over the checker's directions (U, K; -inf when
+    none), and the touching points themselves (U, P, 2) with their mask (U, P)."""
+
+    clearance: FloatArray
+    fail: NDArray[np.int16]
+    touch: NDArray[np.bool_]
+    support: FloatArray
+    touch_xy: FloatArray
+    touch_mask: NDArray[np.bool_]
+
+    def subset(self, sel: NDArray[np.bool_] | NDArray[np.intp]) -> PartEval:
+        return PartEval(
+            self.clearance[sel],
+            self.fail[sel],
+            self.touch[sel],
+            self.support[sel],
+            self.touch_xy[sel],
+            self.touch_mask[sel],
+        )
+
+
 class Checker:
     """Checks configurations against one inflated map and one robot."""
 
@@ -75,16 +89,58 @@ class Checker:
         self.grid = grid
         self.robot = robot
         self.cfg = cfg
-        h = grid.resolution
-        self.sampling = BodySampling.for_spacing(robot, 0.5 * h, belly_spacing=h)
-        labels = self.sampling.labels()
-        self.left_mask = np.isin(labels, LEFT_PARTS)
-        self.right_mask = np.isin(labels, RIGHT_PARTS)
-        self.belly_mask = labels == BELLY
-        self.base_mask = np.isin(labels, (LEFT_TRACK, RIGHT_TRACK, BELLY))
+        g = robot.geometry
+        n_lines = max(2, int(math.ceil(g.track_separation / grid.resolution)) + 1)
+        self.belly_b = np.linspace(0.0, 1.0, n_lines)[1:-1]  # across, left -> right
         ang = np.linspace(0.0, 2 * np.pi, cfg.stability_directions, endpoint=False)
         self.dirs = np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (K, 2)
         self.cost_t = np.linspace(0.0, 1.0, cfg.cost_points)
+
+    # ----------------------------------------------------------------------------------------
+    def part(self, a: FloatArray, b: FloatArray, group: int = 1) -> PartEval:
+        """Segments a -> b (U * group, 3), ``group`` consecutive segments forming one part."""
+        sg: SegmentGaps = segment_gaps(self.grid, a, b, self.cfg.eps)
+        u = a.shape[0] // group
+        clear = sg.min_gap.reshape(u, group).min(axis=1)
+        fail = np.zeros(u, np.int16)
+        fail = np.where(clear < -self.cfg.tol, CODE["clearance"], fail)
+        fail = np.where(sg.unknown.reshape(u, group).any(axis=1), CODE["unknown_cell"], fail)
+        fail = np.where(sg.outside.reshape(u, group).any(axis=1), CODE["outside_map"], fail)
+        xy = sg.touch_xy.reshape(u, -1, 2)
+        mask = sg.touch.reshape(u, -1)
+        proj = np.where(mask[..., None], xy @ self.dirs.T, -np.inf)
+        return PartEval(
+            clear, fail.astype(np.int16), np.asarray(mask.any(axis=1)), proj.max(axis=1), xy, mask
+        )
+
+    def base_parts(self, sk: Skeleton) -> tuple[PartEval, PartEval, PartEval]:
+        """Left track, right track and belly (flipper angles unused)."""
+        left = self.part(sk.l2, sk.l1)
+        right = self.part(sk.r2, sk.r1)
+        bb = self.belly_b[None, :, None]
+        a = (sk.l2[:, None, :] + bb * (sk.r2 - sk.l2)[:, None, :]).reshape(-1, 3)
+        b = (sk.l1[:, None, :] + bb * (sk.r1 - sk.l1)[:, None, :]).reshape(-1, 3)
+        return left, right, self.part(a, b, group=self.belly_b.size)
+
+    def flipper_part(self, sk: Skeleton, which: int, angle: FloatArray) -> PartEval:
+        """Flipper ``which`` (0 alpha_l, 1 alpha_r, 2 beta_l, 3 beta_r) at ``angle`` (U,)."""
+        g = self.robot.geometry
+        c, s_ = np.cos(angle)[:, None], np.sin(angle)[:, None]
+        if which < 2:
+            piv = sk.l1 if which == 0 else sk.r1
+            tip = piv + g.front_flipper_length * (c * sk.x_b + s_ * sk.z_b)
+        else:
+            piv = sk.l2 if which == 2 else sk.r2
+            tip = piv + g.rear_flipper_length * (-c * sk.x_b + s_ * sk.z_b)
+        return self.part(piv, tip)
+
+    def parts(self, q: FloatArray) -> list[PartEval]:
+        """All seven parts of configurations q: left, right track, belly, then the flippers
+        alpha_l, alpha_r, beta_l, beta_r."""
+        sk = skeleton(q, self.robot)
+        out = list(self.base_parts(sk))
+        out += [self.flipper_part(sk, j, q[:, col]) for j, col in enumerate(FLIPPERS)]
+        return out
 
     # ----------------------------------------------------------------------------------------
     def ranges(self, q: FloatArray) -> NDArray[np.int16]:
@@ -100,36 +156,19 @@ class Checker:
             fail = np.where(bad, CODE[name], fail).astype(np.int16)
         return fail
 
-    def surface(self, q: FloatArray) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
-        """Body points (N, P, 3), their z - D (N, P; NaN unknown) and inside mask (N, P)."""
-        pts = body_points(skeleton(q, self.robot), self.sampling)
-        inside = self.grid.inside(pts[..., 0], pts[..., 1])
-        gap = pts[..., 2] - self.grid.at(pts[..., 0], pts[..., 1])
-        return pts, gap, inside
-
     def clearance_only(self, q: FloatArray) -> tuple[FloatArray, NDArray[np.int16]]:
         """Minimum z - D over the body, and the failed check (outside / unknown / clearance)."""
         out_c = np.empty(q.shape[0])
         out_f = np.zeros(q.shape[0], np.int16)
         for a in range(0, q.shape[0], _CHUNK):
             sl = slice(a, a + _CHUNK)
-            _, gap, inside = self.surface(q[sl])
-            c, f = self._clearance(gap, inside)
-            out_c[sl], out_f[sl] = c, f
+            ps = self.parts(q[sl])
+            out_c[sl] = np.min([p.clearance for p in ps], axis=0)
+            out_f[sl] = first_failure([p.fail for p in ps])
         return out_c, out_f
 
-    def _clearance(
-        self, gap: FloatArray, inside: NDArray[np.bool_]
-    ) -> tuple[FloatArray, NDArray[np.int16]]:
-        clear = np.where(np.isnan(gap), np.inf, gap).min(axis=1)
-        fail = np.zeros(gap.shape[0], np.int16)
-        fail = np.where(clear < -self.cfg.tol, CODE["clearance"], fail)
-        fail = np.where(np.isnan(gap).any(axis=1), CODE["unknown_cell"], fail)
-        fail = np.where(~inside.all(axis=1), CODE["outside_map"], fail)
-        return clear, fail.astype(np.int16)
-
     def assess(self, q: FloatArray) -> Assessment:
-        """Every per-configuration check, with clearance, support, stability and cost."""
+        """Every per-configuration check, with clearance, support, exact stability and cost."""
         n = q.shape[0]
         fail = np.zeros(n, np.int16)
         clear = np.empty(n)
@@ -138,17 +177,17 @@ class Checker:
         margin = np.empty(n)
         for a in range(0, n, _CHUNK):
             sl = slice(a, a + _CHUNK)
-            qq = q[sl]
-            pts, gap, inside = self.surface(qq)
-            c, f = self._clearance(gap, inside)
-            touch = np.where(np.isnan(gap), False, gap <= self.cfg.eps)
-            sl_ = touch[:, self.left_mask].any(axis=1)
-            sr_ = touch[:, self.right_mask].any(axis=1)
-            cxy = cog_xy(self, qq)
-            m = np.array([exact_margin(pts[i, touch[i], :2], cxy[i]) for i in range(qq.shape[0])])
+            ps = self.parts(q[sl])
+            left, right, _, lf, rf, lr, rr = ps
+            f = first_failure([p.fail for p in ps])
+            sl_ = left.touch | lf.touch | lr.touch
+            sr_ = right.touch | rf.touch | rr.touch
+            m = margins_from_parts(ps, cog_xy(self, q[sl]))
             f = np.where((f == 0) & ~(sl_ & sr_), CODE["support"], f)
             f = np.where((f == 0) & (m < self.cfg.min_stability_margin), CODE["stability"], f)
-            fail[sl], clear[sl], sup_l[sl], sup_r[sl], margin[sl] = f, c, sl_, sr_, m
+            fail[sl] = f
+            clear[sl] = np.min([p.clearance for p in ps], axis=0)
+            sup_l[sl], sup_r[sl], margin[sl] = sl_, sr_, m
         rng = self.ranges(q)
         fail = np.where(rng != 0, rng, fail).astype(np.int16)
         return Assessment(fail, clear, sup_l, sup_r, margin, self.cost(q))
@@ -157,10 +196,8 @@ class Checker:
         """Sum over points of the base's middle line of (D - z)^2 (METHOD 5, step 4)."""
         rot = rotation(q[:, YAW], q[:, PITCH], q[:, ROLL])
         o = q[:, OX : OZ + 1]
-        line = (
-            o[:, None, :]
-            + (self.cost_t[None, :, None] * self.robot.geometry.base_length) * (rot[:, None, :, 0])
-        )
+        length = self.robot.geometry.base_length
+        line = o[:, None, :] + (self.cost_t[None, :, None] * length) * rot[:, None, :, 0]
         d = self.grid.at(line[..., 0], line[..., 1])
         return np.asarray(np.nansum((d - line[..., 2]) ** 2, axis=1))
 
@@ -211,64 +248,33 @@ class Checker:
 
 
 # ------------------------------------------------------------------------------------------------
-# Factored evaluation for the search: the base once per pose, each flipper once per
-# (pose, angle); a child's checks are then a combination of gathers. ``Checker.assess`` is
-# the reference it must agree with (tests compare them).
 
 
-@dataclass(frozen=True)
-class PartEval:
-    """Per evaluated part (U,): clearance, failure, touching, support function (U, K)."""
-
-    clearance: FloatArray
-    fail: NDArray[np.int16]
-    touch: NDArray[np.bool_]
-    support: FloatArray
-
-
-def _part_eval(ck: Checker, pts: FloatArray) -> PartEval:
-    inside = ck.grid.inside(pts[..., 0], pts[..., 1])
-    gap = pts[..., 2] - ck.grid.at(pts[..., 0], pts[..., 1])
-    clear, fail = ck._clearance(gap, inside)
-    touch = np.where(np.isnan(gap), False, gap <= ck.cfg.eps)
-    proj = np.where(touch[..., None], pts[..., :2] @ ck.dirs.T, -np.inf)
-    return PartEval(clear, fail, np.asarray(touch.any(axis=1)), proj.max(axis=1))
-
-
-def evaluate_base(ck: Checker, q: FloatArray) -> tuple[PartEval, PartEval, PartEval]:
-    """Left track, right track and belly of poses q (M, NQ) (flipper angles unused)."""
-    sk = skeleton(q, ck.robot)
-    t = ck.sampling.seg_t[None, :, None]
-    left = sk.l2[:, None, :] + t * (sk.l1 - sk.l2)[:, None, :]
-    right = sk.r2[:, None, :] + t * (sk.r1 - sk.r2)[:, None, :]
-    a = ck.sampling.belly_a[None, :, None]
-    b = ck.sampling.belly_b[None, :, None]
-    lb = sk.l2[:, None, :] + a * (sk.l1 - sk.l2)[:, None, :]
-    rb = sk.r2[:, None, :] + a * (sk.r1 - sk.r2)[:, None, :]
-    return _part_eval(ck, left), _part_eval(ck, right), _part_eval(ck, lb + b * (rb - lb))
-
-
-def evaluate_flipper(ck: Checker, q: FloatArray, which: int, angle: FloatArray) -> PartEval:
-    """Flipper ``which`` (0 alpha_l, 1 alpha_r, 2 beta_l, 3 beta_r) of poses q at ``angle``."""
-    g = ck.robot.geometry
-    sk = skeleton(q, ck.robot)
-    c, s_ = np.cos(angle)[:, None], np.sin(angle)[:, None]
-    if which < 2:
-        piv = sk.l1 if which == 0 else sk.r1
-        tip_dir = c * sk.x_b + s_ * sk.z_b
-        length = g.front_flipper_length
-    else:
-        piv = sk.l2 if which == 2 else sk.r2
-        tip_dir = -c * sk.x_b + s_ * sk.z_b
-        length = g.rear_flipper_length
-    pts = piv[:, None, :] + (ck.sampling.seg_t[None, :, None] * length) * tip_dir[:, None, :]
-    return _part_eval(ck, pts)
+def first_failure(fails: list[NDArray[np.int16]]) -> NDArray[np.int16]:
+    """Element-wise the first non-zero failure code of the list, in list order."""
+    out = np.zeros_like(fails[0])
+    for f in fails:
+        out = np.where(out == 0, f, out)
+    return out.astype(np.int16)
 
 
 def cog_xy(ck: Checker, q: FloatArray) -> FloatArray:
+    """Ground projection (N, 2) of the centre of gravity."""
     rot = rotation(q[:, YAW], q[:, PITCH], q[:, ROLL])
     cog = q[:, OX : OZ + 1] + np.einsum("nij,j->ni", rot, np.asarray(ck.robot.cog_body))
     return np.asarray(cog[:, :2])
+
+
+def margins_from_parts(parts: list[PartEval], cog: FloatArray) -> FloatArray:
+    """Exact stability margins (U,) from the touching points of all parts of U configs."""
+    xy = np.concatenate([p.touch_xy for p in parts], axis=1)
+    mask = np.concatenate([p.touch_mask for p in parts], axis=1)
+    return np.array([exact_margin(xy[i, mask[i]], cog[i]) for i in range(cog.shape[0])])
+
+
+def exact_margins(ck: Checker, q: FloatArray) -> FloatArray:
+    """Exact stability margins (N,) of configurations q (N, NQ)."""
+    return margins_from_parts(ck.parts(q), cog_xy(ck, q))
 
 
 def exact_margin(points_xy: FloatArray, c: FloatArray) -> float:
@@ -298,11 +304,3 @@ def _distance_to_segments(a: FloatArray, b: FloatArray, c: FloatArray) -> float:
     den = np.maximum((ab * ab).sum(-1), 1e-18)
     t = np.clip(((c - a) * ab).sum(-1) / den, 0.0, 1.0)
     return float(np.linalg.norm(a + t[..., None] * ab - c, axis=-1).min())
-
-
-def exact_margins(ck: Checker, q: FloatArray) -> FloatArray:
-    """Exact stability margins (N,) of configurations q (N, NQ)."""
-    pts, gap, _ = ck.surface(q)
-    touch = np.where(np.isnan(gap), False, gap <= ck.cfg.eps)
-    cxy = cog_xy(ck, q)
-    return np.array([exact_margin(pts[i, touch[i], :2], cxy[i]) for i in range(q.shape[0])])

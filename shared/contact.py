@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 _BIG = 1.0e3  # metres: height used for unknown / outside cells (a blocking column)
+_EDGE = 1.0e-9  # metres: tolerance of boundary comparisons
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,41 @@ class Grid:
 # 4.1: a segment rotating in a vertical plane
 
 
+def ground_intervals(
+    grid: Grid, start: FloatArray, direction: FloatArray, t_lo: FloatArray, t_hi: FloatArray
+) -> tuple[FloatArray, FloatArray, NDArray[np.intp], NDArray[np.intp], NDArray[np.bool_]]:
+    """Exact traversal of the cells under horizontal rays (nearest-cell squares).
+
+    start: (N, 2) ray origins; direction: (N, 2) unit vectors; the rays span horizontal
+    distances [t_lo, t_hi] (N,). Returns t_in, t_out, row, col and valid, each (N, K): the
+    parameter interval of every cell crossed (invalid entries have zero length).
+    """
+    n = start.shape[0]
+    h = grid.resolution
+    t_lo = np.broadcast_to(np.asarray(t_lo, dtype=np.float64), (n,))
+    t_hi = np.broadcast_to(np.asarray(t_hi, dtype=np.float64), (n,))
+    k = np.arange(int(np.ceil(float(t_hi.max(initial=0.0)) / h)) + 2)
+    ts = [t_lo[:, None], t_hi[:, None]]
+    for axis in (0, 1):
+        org = grid.origin[axis]
+        comp = direction[:, axis]
+        pos = start[:, axis]
+        safe = np.where(np.abs(comp) < 1e-12, 1.0, comp)
+        cell = np.rint((pos - org) / h)
+        sgn = np.where(comp >= 0, 1.0, -1.0)
+        # boundaries between cells lie at org + (c + 0.5) h; the first one ahead of the origin:
+        lines = org + ((cell + 0.5 * sgn)[:, None] + sgn[:, None] * k[None, :]) * h
+        t = (lines - pos[:, None]) / safe[:, None]
+        ts.append(np.where(np.abs(comp)[:, None] < 1e-12, np.inf, t))
+    t = np.sort(np.concatenate(ts, axis=1), axis=1)
+    t = np.clip(t, t_lo[:, None], t_hi[:, None])
+    t_in, t_out = t[:, :-1], t[:, 1:]
+    mid = 0.5 * (t_in + t_out)
+    col = np.rint((start[:, 0:1] + mid * direction[:, 0:1] - grid.origin[0]) / h).astype(np.intp)
+    row = np.rint((start[:, 1:2] + mid * direction[:, 1:2] - grid.origin[1]) / h).astype(np.intp)
+    return t_in, t_out, row, col, t_out > t_in + 1e-12
+
+
 def vertical_first_contact(
     grid: Grid, pivots: FloatArray, direction: FloatArray, length: float, eps_u: float
 ) -> FloatArray:
@@ -66,29 +102,9 @@ def vertical_first_contact(
     p = np.asarray(pivots, dtype=np.float64).reshape(-1, 3)
     n = p.shape[0]
     d = np.broadcast_to(np.asarray(direction, dtype=np.float64), (n, 2))
-    h = grid.resolution
-    x0, y0 = grid.origin
-    k = np.arange(int(np.ceil(length / h)) + 2)
-    ts = [np.full((n, 1), eps_u), np.full((n, 1), length)]
-    for axis, org in ((0, x0), (1, y0)):
-        comp = d[:, axis]
-        pos = p[:, axis]
-        safe = np.where(np.abs(comp) < 1e-12, 1.0, comp)
-        cell = np.rint((pos - org) / h)
-        sgn = np.where(comp >= 0, 1.0, -1.0)
-        # boundaries between cells lie at org + (c + 0.5) h; the first one ahead of P:
-        first = cell + 0.5 * sgn
-        lines = org + (first[:, None] + sgn[:, None] * k[None, :]) * h
-        t = (lines - pos[:, None]) / safe[:, None]
-        t = np.where(np.abs(comp)[:, None] < 1e-12, np.inf, t)
-        ts.append(t)
-    t = np.sort(np.concatenate(ts, axis=1), axis=1)
-    t = np.clip(t, eps_u, length)
-    t_in, t_out = t[:, :-1], t[:, 1:]
-    valid = t_out > t_in + 1e-12
-    mid = 0.5 * (t_in + t_out)
-    col = np.rint((p[:, 0:1] + mid * d[:, 0:1] - x0) / h).astype(np.intp)
-    row = np.rint((p[:, 1:2] + mid * d[:, 1:2] - y0) / h).astype(np.intp)
+    t_in, t_out, row, col, valid = ground_intervals(
+        grid, p[:, :2], d, np.full(n, eps_u), np.full(n, length)
+    )
     delta = grid.lookup(row, col) - p[:, 2:3]
     ll = length * length
     reach = t_in * t_in + delta * delta <= ll
@@ -99,6 +115,62 @@ def vertical_first_contact(
     gamma = np.where(up, g_up, g_down)
     gamma = np.where(valid, gamma, -np.inf)
     return np.asarray(gamma.max(axis=1), dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class SegmentGaps:
+    """Exact z - D along segments over nearest-cell terrain, per segment (N,) and the touching
+    points (N, P, 2) with their mask (N, P): ends of every touching stretch."""
+
+    min_gap: FloatArray
+    unknown: NDArray[np.bool_]
+    outside: NDArray[np.bool_]
+    touch_xy: FloatArray
+    touch: NDArray[np.bool_]
+
+
+def segment_gaps(grid: Grid, a: FloatArray, b: FloatArray, eps: float) -> SegmentGaps:
+    """Minimum of z - D over whole segments a -> b (N, 3), exactly: within each crossed cell z
+    is linear, so its minimum is at an end of the cell's interval. A segment point with
+    z <= D + eps touches; the touching stretches' ends are returned as touching points."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 3)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 3)
+    n = a.shape[0]
+    hv = b[:, :2] - a[:, :2]
+    length = np.hypot(hv[:, 0], hv[:, 1])
+    flat = length < 1e-12
+    d = np.where(flat[:, None], np.array([1.0, 0.0]), hv / np.where(flat, 1.0, length)[:, None])
+    t_in, t_out, row, col, valid = ground_intervals(grid, a[:, :2], d, np.zeros(n), length)
+    # degenerate (vertical) segments: one zero-length interval at the start cell
+    valid[:, 0] |= flat
+    rows, cols = grid.d.shape
+    inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
+    dv = grid.d[np.where(inside, row, 0), np.where(inside, col, 0)]
+    unknown = valid & inside & np.isnan(dv)
+    outside = valid & ~inside
+    slope = np.where(flat, 0.0, (b[:, 2] - a[:, 2]) / np.where(flat, 1.0, length))[:, None]
+    z_in = a[:, 2:3] + slope * t_in
+    z_out = a[:, 2:3] + slope * t_out
+    z_out = np.where(flat[:, None], np.minimum(a[:, 2:3], b[:, 2:3]), z_out)
+    z_in = np.where(flat[:, None], np.minimum(a[:, 2:3], b[:, 2:3]), z_in)
+    known = valid & inside & ~np.isnan(dv)
+    dk = np.where(known, dv, 0.0)
+    gap = np.where(known, np.minimum(z_in, z_out) - dk, np.inf)
+    thr = dk + eps
+    ok_in = known & (z_in <= thr)
+    ok_out = known & (z_out <= thr)
+    cross = ok_in ^ ok_out
+    dz = np.where(np.abs(z_out - z_in) < 1e-15, 1.0, z_out - z_in)
+    t_c = t_in + np.clip((thr - z_in) / dz, 0.0, 1.0) * (t_out - t_in)
+    tt = np.concatenate([t_in, t_out, t_c], axis=1)
+    xy = a[:, None, :2] + tt[:, :, None] * d[:, None, :]
+    return SegmentGaps(
+        gap.min(axis=1),
+        unknown.any(axis=1),
+        outside.any(axis=1),
+        xy,
+        np.concatenate([ok_in, ok_out, cross], axis=1),
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -194,7 +266,9 @@ def roll_first_contact(
     za_hi = np.where(flat, np.where(a_ok, np.inf, -np.inf), np.maximum(za1, za2))
     top = np.minimum(z_hi, za_hi)
     bottom = np.maximum(z_lo, za_lo)
-    ok = (vt > eps) & (vt <= width) & (top >= bottom)
+    # boundary lines (vt exactly eps or width) count the same on both sides of the robot: cell
+    # centres carry last-bit rounding that differs between mirror images
+    ok = (vt > eps + _EDGE) & (vt <= width + _EDGE) & (top >= bottom)
     e_hi = np.arctan2(n0 + top * nz, vt)
     e_lo = np.arctan2(n0 + bottom * nz, vt)
     up = np.broadcast_to(np.asarray(upper, dtype=np.float64).reshape(-1), (n,))[pi_, None]

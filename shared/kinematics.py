@@ -23,11 +23,6 @@ OX, OY, OZ, YAW, PITCH, ROLL, ALPHA_L, ALPHA_R, BETA_L, BETA_R = range(NQ)
 FLIPPERS = (ALPHA_L, ALPHA_R, BETA_L, BETA_R)
 FLIPPER_NAMES = ("alpha_l", "alpha_r", "beta_l", "beta_r")
 
-# Body part labels of sampled body points.
-LEFT_TRACK, RIGHT_TRACK, LEFT_FRONT, RIGHT_FRONT, LEFT_REAR, RIGHT_REAR, BELLY = range(7)
-LEFT_PARTS = (LEFT_TRACK, LEFT_FRONT, LEFT_REAR)
-RIGHT_PARTS = (RIGHT_TRACK, RIGHT_FRONT, RIGHT_REAR)
-
 
 def rotation(yaw: FloatArray, pitch: FloatArray, roll: FloatArray) -> FloatArray:
     """R = Rz(yaw) Ry(pitch) Rx(roll); inputs of shape S, output (*S, 3, 3).
@@ -98,64 +93,6 @@ def skeleton(q: FloatArray, robot: RobotModel) -> Skeleton:
         x_b=xb,
         y_b=yb,
         z_b=zb,
-    )
-
-
-@dataclass(frozen=True)
-class BodySampling:
-    """Where body points are sampled: fractions along each segment and over the belly."""
-
-    seg_t: FloatArray  # (ns,) in [0, 1] along tracks and flippers
-    belly_a: FloatArray  # (nb,) fraction along the base (S2 -> S1), interior grid
-    belly_b: FloatArray  # (nb,) fraction across (left -> right), interior grid
-
-    @staticmethod
-    def for_spacing(
-        robot: RobotModel, spacing: float, belly_spacing: float | None = None
-    ) -> BodySampling:
-        """Sample segments at most ``spacing`` and the belly ``belly_spacing`` metres apart."""
-        g = robot.geometry
-        bs = spacing if belly_spacing is None else belly_spacing
-        longest = max(g.base_length, g.front_flipper_length, g.rear_flipper_length)
-        ns = max(2, int(np.ceil(longest / spacing)) + 1)
-        na = max(2, int(np.ceil(g.base_length / bs)) + 1)
-        nw = max(2, int(np.ceil(g.track_separation / bs)) + 1)
-        a, b = np.meshgrid(np.linspace(0, 1, na), np.linspace(0, 1, nw)[1:-1], indexing="ij")
-        return BodySampling(np.linspace(0.0, 1.0, ns), a.ravel(), b.ravel())
-
-    def labels(self) -> NDArray[np.int8]:
-        ns, nb = len(self.seg_t), len(self.belly_a)
-        parts = [np.full(ns, p, np.int8) for p in range(6)] + [np.full(nb, BELLY, np.int8)]
-        return np.concatenate(parts)
-
-
-def body_points(sk: Skeleton, sampling: BodySampling) -> FloatArray:
-    """Sampled skeleton points of the whole body: shape (..., P, 3), P = 6 * ns + nb.
-
-    Order: left track, right track, left front, right front, left rear, right rear flipper,
-    belly (interior of the base rectangle); see ``BodySampling.labels``.
-    """
-    t = sampling.seg_t[:, None]
-
-    def seg(a: FloatArray, b: FloatArray) -> FloatArray:
-        return a[..., None, :] + t * (b - a)[..., None, :]
-
-    a = sampling.belly_a[:, None]
-    b = sampling.belly_b[:, None]
-    left = sk.l2[..., None, :] + a * (sk.l1 - sk.l2)[..., None, :]
-    right = sk.r2[..., None, :] + a * (sk.r1 - sk.r2)[..., None, :]
-    belly = left + b * (right - left)
-    return np.concatenate(
-        [
-            seg(sk.l2, sk.l1),
-            seg(sk.r2, sk.r1),
-            seg(sk.l1, sk.l0),
-            seg(sk.r1, sk.r0),
-            seg(sk.l2, sk.l3),
-            seg(sk.r2, sk.r3),
-            belly,
-        ],
-        axis=-2,
     )
 
 

@@ -5,8 +5,8 @@ the reference side's S2 advances by ``step`` along the heading; pose candidates 
 pitch from contact and near the previous pitches, roll from contact) are generated once for
 the whole beam; flippers follow their first contact as fast as the flipper rate allows, or
 are held where they are; every candidate passes every check (``shared.checks``) before it may
-enter a beam of the best partial paths, at most one per (height, pitch) bucket. The search
-refuses, with the place and the check, only when no partial path can be extended.
+enter a beam of the best partial paths, at most one per (height, pitch, roll sign) bucket.
+The search refuses, with the place and the check, only when no partial path can be extended.
 """
 
 from __future__ import annotations
@@ -26,9 +26,8 @@ from shared.checks import (
     Checker,
     PartEval,
     cog_xy,
-    evaluate_base,
-    evaluate_flipper,
     exact_margins,
+    first_failure,
 )
 from shared.contact import Grid, roll_first_contact, tilted_first_contact, vertical_first_contact
 from shared.elevation import ElevationMap
@@ -167,13 +166,13 @@ class Planner:
         poses = poses[pose_fail == 0]
         if poses.shape[0] == 0:
             return None, _name(worst or CODE["clearance"]), 0
-        base = evaluate_base(self.checker, poses)
-        bfail = _first_failure([p.fail for p in base])
+        base = self.checker.base_parts(skeleton(poses, self.robot))
+        bfail = first_failure([p.fail for p in base])
         if (bfail != 0).any():
             worst = max(worst, int(bfail.max()))
             keep = bfail == 0
             poses = poses[keep]
-            base = (_subset(base[0], keep), _subset(base[1], keep), _subset(base[2], keep))
+            base = (base[0].subset(keep), base[1].subset(keep), base[2].subset(keep))
         if poses.shape[0] == 0:
             return None, _name(worst), 0
         # children's cost is their pose's cost and each beam bucket holds one pose: place the
@@ -181,17 +180,11 @@ class Planner:
         pcost = self.checker.cost(poses)
         order = np.lexsort((np.round(np.abs(poses[:, ROLL]), 9), np.round(pcost, 12)))
         # the cheapest pose of each bucket first, the others only if those fail
-        keys = np.stack(
-            [
-                np.floor(poses[order, OZ] / self.cfg.bucket_height),
-                np.floor(poses[order, PITCH] / self.cfg.bucket_pitch),
-            ],
-            axis=1,
-        )
-        _, first = np.unique(keys, axis=0, return_index=True)
+        _, first = np.unique(_buckets(self.cfg, poses[order]), axis=0, return_index=True)
         lead = np.zeros(order.size, bool)
         lead[first] = True
         order = np.concatenate([order[lead], order[~lead]])
+        rank = np.column_stack([np.round(pcost, 12), np.round(np.abs(poses[:, ROLL]), 9)])[order]
         sel = _Selection()
         n_children = 0
         size = self.cfg.beam_width
@@ -199,11 +192,14 @@ class Planner:
         # the start is the robot at rest (METHOD 5, step 1): one configuration, the cheapest
         width = self.cfg.beam_width if prev is not None else 1
         while start < order.size and len(sel.q) < width:
-            idx = order[start : start + size]
-            start += size
+            stop = min(start + size, order.size)
+            while stop < order.size and (rank[stop] == rank[stop - 1]).all():
+                stop += 1  # never split equals (mirror images) between batches
+            idx = order[start:stop]
+            start = stop
             size *= 2
             sub = poses[idx]
-            sub_base = (_subset(base[0], idx), _subset(base[1], idx), _subset(base[2], idx))
+            sub_base = (base[0].subset(idx), base[1].subset(idx), base[2].subset(idx))
             contacts, blocked = self._flipper_contacts(sub)
             children, parent, pose_of, tfail = self._children(sub, contacts, blocked, prev)
             if children.shape[0] == 0:
@@ -245,7 +241,8 @@ class Planner:
             key = np.column_stack([pose_of, np.round(children[:, col], 9)])
             uk, inv = np.unique(key, axis=0, return_inverse=True)
             inv = inv.reshape(-1)
-            part = evaluate_flipper(ck, poses[uk[:, 0].astype(np.intp)], j, uk[:, 1])
+            sk = skeleton(poses[uk[:, 0].astype(np.intp)], self.robot)
+            part = ck.flipper_part(sk, j, uk[:, 1])
             clear = np.minimum(clear, part.clearance[inv])
             ffail = np.where(ffail == 0, part.fail[inv], ffail).astype(np.int16)
             if j in (0, 2):
@@ -364,17 +361,10 @@ class Planner:
         cfg, g = self.cfg, self.robot.geometry
         m = z.size
         fail = np.zeros(m, np.int16)
-        t = self.checker.sampling.seg_t
         xb = np.column_stack([np.cos(pitch) * ctx.d[0], np.cos(pitch) * ctx.d[1], -np.sin(pitch)])
-        pts = np.stack([np.full(m, ph[0]), np.full(m, ph[1]), z], axis=1)[:, None, :] + (
-            t[None, :, None] * g.base_length * xb[:, None, :]
-        )
-        gap = pts[..., 2] - self.grid.at(pts[..., 0], pts[..., 1])
-        fail = np.where(
-            np.nanmin(np.where(np.isnan(gap), np.inf, gap), axis=1) < -cfg.tol,
-            CODE["clearance"],
-            fail,
-        )
+        p2 = np.stack([np.full(m, ph[0]), np.full(m, ph[1]), z], axis=1)
+        track = self.checker.part(p2, p2 + g.base_length * xb)
+        fail = np.where(track.clearance < -cfg.tol, CODE["clearance"], fail)
         reach = max(g.front_flipper_length, g.rear_flipper_length) + cfg.eps
         fail = np.where((fail == 0) & (z - d_p > reach), CODE["support"], fail)
         if prev is not None:
@@ -564,7 +554,7 @@ class Planner:
         stats: dict[str, float],
         width: int,
     ) -> None:
-        """Add the best candidates to ``sel``: one per (height, pitch) bucket, each with a
+        """Add the best candidates to ``sel``: one per bucket (``_buckets``), each with a
         clean sweep from its parent, until ``width`` are chosen."""
         cfg = self.cfg
         cost = a.cost[good]
@@ -576,22 +566,22 @@ class Planner:
             change = dfl.sum(axis=1)
         else:
             change = np.zeros(good.size)
-        # symmetric tie-breaks: cost, then |roll|, then flipper change
-        order = np.lexsort((np.round(change, 9), np.round(roll, 9), np.round(cost, 12)))
-        cand = good[order]
-        bucket = np.stack(
-            [
-                np.floor(children[cand, OZ] / cfg.bucket_height),
-                np.floor(children[cand, PITCH] / cfg.bucket_pitch),
-            ],
-            axis=1,
+        # mirror-symmetric tie-breaks: cost, |roll|, flipper change, then the flippers of the
+        # raised side before the lowered side's
+        hs = _high_side_flippers(children[good])
+        order = np.lexsort(
+            tuple(np.round(hs[:, k], 9) for k in range(3, -1, -1))
+            + (np.round(change, 9), np.round(roll, 9), np.round(cost, 12))
         )
+        cand = good[order]
+        bucket = _buckets(cfg, children[cand])
+        rank = np.column_stack([np.round(cost, 12), np.round(roll, 9), np.round(change, 9)])[order]
         pos = 0
-        while len(sel.q) < width and pos < cand.size:
+        while sel.room(width, rank[pos] if pos < cand.size else None) and pos < cand.size:
             batch: list[int] = []
-            seen: set[tuple[float, float]] = set()
+            seen: set[tuple[float, ...]] = set()
             while pos < cand.size and len(batch) < 2 * cfg.beam_width:
-                key = (float(bucket[pos, 0]), float(bucket[pos, 1]))
+                key = tuple(bucket[pos].tolist())
                 if key not in sel.taken and key not in seen:
                     batch.append(pos)
                     seen.add(key)
@@ -607,9 +597,10 @@ class Planner:
                 sel.sweep_failed += int((~sw).sum())
                 ok[np.nonzero(ok)[0][~sw]] = False
             for j, p in enumerate(batch):
-                key = (float(bucket[p, 0]), float(bucket[p, 1]))
-                if ok[j] and key not in sel.taken and len(sel.q) < width:
+                key = tuple(bucket[p].tolist())
+                if ok[j] and key not in sel.taken and sel.room(width, rank[p]):
                     sel.taken.add(key)
+                    sel.last_rank = rank[p]
                     c = int(cand[p])
                     sel.q.append(children[c])
                     sel.parent.append(int(parent[c]))
@@ -702,8 +693,18 @@ class _Selection:
     q: list[FloatArray] = field(default_factory=list)
     parent: list[int] = field(default_factory=list)
     cost: list[float] = field(default_factory=list)
-    taken: set[tuple[float, float]] = field(default_factory=set)
+    taken: set[tuple[float, ...]] = field(default_factory=set)
     sweep_failed: int = 0
+    last_rank: FloatArray | None = None
+
+    def room(self, width: int, rank: FloatArray | None) -> bool:
+        """Below ``width``, or tied with the last one taken: mirror images (equal cost, |roll|
+        and flipper change) are kept together, so the beam stays mirror-symmetric."""
+        if len(self.q) < width:
+            return True
+        return (
+            rank is not None and self.last_rank is not None and bool((rank == self.last_rank).all())
+        )
 
 
 @dataclass(frozen=True)
@@ -723,15 +724,36 @@ def _dedup(values: FloatArray, quantum: float) -> FloatArray:
     return np.sort(v[first])
 
 
-def _first_failure(fails: list[NDArray[np.int16]]) -> NDArray[np.int16]:
-    out = np.zeros_like(fails[0])
-    for f in fails:
-        out = np.where(out == 0, f, out)
-    return out.astype(np.int16)
+def _buckets(cfg: PlannerConfig, q: FloatArray) -> FloatArray:
+    """Beam buckets (N, 4): height of S_middle,2, pitch, the sign of the roll and, when the roll
+    is zero, the sign of the flippers' left-right difference: a configuration and its mirror
+    image are always in different buckets, so both survive or neither does."""
+    level = np.abs(q[:, ROLL]) < 1e-9
+    sign = np.where(level, 0.0, np.sign(q[:, ROLL]))
+    lr = q[:, ALPHA_L] + q[:, BETA_L] - q[:, ALPHA_R] - q[:, BETA_R]
+    lr_sign = np.where(level & (np.abs(lr) > 1e-9), np.sign(lr), 0.0)
+    return np.column_stack(
+        [
+            np.floor(q[:, OZ] / cfg.bucket_height),
+            np.floor(q[:, PITCH] / cfg.bucket_pitch),
+            sign,
+            lr_sign,
+        ]
+    )
 
 
-def _subset(p: PartEval, sel: NDArray[np.bool_] | NDArray[np.intp]) -> PartEval:
-    return PartEval(p.clearance[sel], p.fail[sel], p.touch[sel], p.support[sel])
+def _high_side_flippers(q: FloatArray) -> FloatArray:
+    """Flipper angles (N, 4) as (front high, front low, rear high, rear low), the high side
+    being the one the roll raises (left for roll >= 0): invariant under mirroring."""
+    left_high = q[:, ROLL] >= 0
+    return np.column_stack(
+        [
+            np.where(left_high, q[:, ALPHA_L], q[:, ALPHA_R]),
+            np.where(left_high, q[:, ALPHA_R], q[:, ALPHA_L]),
+            np.where(left_high, q[:, BETA_L], q[:, BETA_R]),
+            np.where(left_high, q[:, BETA_R], q[:, BETA_L]),
+        ]
+    )
 
 
 def _name(code: int) -> str:

@@ -194,16 +194,41 @@ def skeleton(pose: Pose, robot: RobotModel) -> dict[str, NDArray[np.float64]]:
     return out
 
 
-def _segment(a: NDArray, b: NDArray, step: float) -> NDArray[np.float64]:
+def _segment(
+    a: NDArray, b: NDArray, step: float, cells: tuple[float, tuple[float, float]] | None = None
+) -> NDArray[np.float64]:
+    """Points along a -> b every <= step; with ``cells`` = (resolution, origin) also the points
+    just before and after every crossing of a cell boundary (x or y = origin + (k + 1/2) res).
+    Within one cell z is linear along the segment, so the lowest z - D of the segment is then
+    at one of the points: the check is exact, not merely dense."""
     n = max(2, int(math.ceil(float(np.linalg.norm(b - a)) / step - 1e-12)) + 1)
-    t = np.linspace(0.0, 1.0, n)[:, None]
+    ts = [np.linspace(0.0, 1.0, n)]
+    if cells is not None:
+        res, origin = cells
+        for axis in (0, 1):
+            lo, hi = sorted((float(a[axis]), float(b[axis])))
+            if hi - lo < 1e-12:
+                continue
+            k = np.arange(
+                math.floor((lo - origin[axis]) / res - 0.5), math.ceil((hi - origin[axis]) / res)
+            )
+            lines = origin[axis] + (k + 0.5) * res
+            t = (lines - a[axis]) / (b[axis] - a[axis])
+            t = t[(t > 0.0) & (t < 1.0)]
+            ts += [np.clip(t - 1e-9, 0.0, 1.0), np.clip(t + 1e-9, 0.0, 1.0)]
+    t = np.sort(np.concatenate(ts))[:, None]
     return a[None, :] + t * (b - a)[None, :]
 
 
 def body_points(
-    pose: Pose, robot: RobotModel, resolution: float
+    pose: Pose,
+    robot: RobotModel,
+    resolution: float,
+    origin: tuple[float, float] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
-    """Sample points of the body's skeleton (N x 3) and the part index of each (PART_NAMES)."""
+    """Sample points of the body's skeleton (N x 3) and the part index of each (PART_NAMES).
+    With the grid's ``origin``, tracks and flippers also get the points on both sides of every
+    cell boundary they cross (see ``_segment``)."""
     sk = skeleton(pose, robot)
     seg_step = 0.5 * resolution
     pts: list[NDArray] = []
@@ -218,7 +243,7 @@ def body_points(
             ("r2", "r3"),
         )
     ):
-        p = _segment(sk[a], sk[b], seg_step)
+        p = _segment(sk[a], sk[b], seg_step, None if origin is None else (resolution, origin))
         pts.append(p)
         part.append(np.full(len(p), k, dtype=np.intp))
     g = robot.geometry
@@ -310,7 +335,7 @@ def _pose_of(cfg: dict[str, Any], robot: RobotModel) -> tuple[Pose, list[str]]:
 def _evaluate_pose(
     pose: Pose, elevation: ElevationMap, robot: RobotModel, infl: BruteInflation
 ) -> dict[str, Any]:
-    pts, part = body_points(pose, robot, elevation.resolution)
+    pts, part = body_points(pose, robot, elevation.resolution, elevation.origin)
     d, inside = infl.sample(pts[:, 0], pts[:, 1])
     known = inside & np.isfinite(d)
     gap = np.where(known, pts[:, 2] - d, np.nan)

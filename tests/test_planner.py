@@ -70,21 +70,20 @@ def test_any_heading() -> None:
 
 
 def _low_side_block(mirror: bool) -> ElevationMap:
-    """A 4 cm block under the left track only (right track with ``mirror``), 1 cm cells,
-    symmetric about y = 0 so that mirroring is exact."""
+    """A 4 cm block under the left track only, 1 cm cells on rows symmetric about y = 0;
+    ``mirror``: the same heights with the rows reversed (the block under the right track)."""
     res = 0.01
-    xs = np.arange(-0.5, 1.3 + 1e-9, res)
-    ys = np.arange(-0.6, 0.6 + 1e-9, res)
+    xs = np.arange(-50, 131) * res
+    ys = np.arange(-60, 61) * res  # row i and row -i are exact mirror images
     x, y = np.meshgrid(xs, ys)
-    side = -y if mirror else y
-    h = np.where((x >= 0.35) & (x < 0.75) & (side > 0.02) & (side < 0.3), 0.04, 0.0)
-    return ElevationMap(h, res, (float(xs[0]), float(ys[0])))
+    h = np.where((x >= 0.35) & (x < 0.75) & (y > 0.025) & (y < 0.3), 0.04, 0.0)
+    return ElevationMap(h[::-1] if mirror else h, res, (float(xs[0]), float(ys[0])))
 
 
 @pytest.mark.xfail(
     strict=True,
-    reason="known defect (issue 2 stays open): both plans are valid but the search's "
-    "tie-breaks are not exactly mirror-symmetric (float cost ties, left side generated first)",
+    reason="known defect (issue 2 open): the beams are mirror images for the first 43 of 67 "
+    "steps; a decision near a check threshold then goes differently on the two sides",
 )
 def test_mirrored_terrain_gives_a_mirrored_plan() -> None:
     a = _plan(_low_side_block(False), (0.0, 0.0), (1.0, 0.0))
