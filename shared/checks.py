@@ -108,10 +108,24 @@ class Checker:
         fail = np.where(sg.outside.reshape(u, group).any(axis=1), CODE["outside_map"], fail)
         xy = sg.touch_xy.reshape(u, -1, 2)
         mask = sg.touch.reshape(u, -1)
-        proj = np.where(mask[..., None], xy @ self.dirs.T, -np.inf)
         return PartEval(
-            clear, fail.astype(np.int16), np.asarray(mask.any(axis=1)), proj.max(axis=1), xy, mask
+            clear,
+            fail.astype(np.int16),
+            np.asarray(mask.any(axis=1)),
+            self._support(xy, mask),
+            xy,
+            mask,
         )
+
+    def _support(self, xy: FloatArray, mask: NDArray[np.bool_]) -> FloatArray:
+        """Support function (U, K) of the touching points only; -inf where none touch."""
+        out = np.full((xy.shape[0], self.dirs.shape[0]), -np.inf)
+        iu, ip = np.nonzero(mask)
+        if iu.size:
+            proj = xy[iu, ip] @ self.dirs.T
+            starts = np.flatnonzero(np.r_[True, iu[1:] != iu[:-1]])
+            out[iu[starts]] = np.maximum.reduceat(proj, starts, axis=0)
+        return out
 
     def base_parts(self, sk: Skeleton) -> tuple[PartEval, PartEval, PartEval]:
         """Left track, right track and belly (flipper angles unused)."""

@@ -161,20 +161,60 @@ class Planner:
     def _step(
         self, ctx: _Leg, s: float, prev: _Beam | None, stats: dict[str, float]
     ) -> tuple[_Beam | None, str, int]:
-        poses, pose_fail = self._poses(ctx, s, prev)
-        worst = int(pose_fail.max()) if pose_fail.size else 0
-        poses = poses[pose_fail == 0]
-        if poses.shape[0] == 0:
+        cand, cand_fail = self._pose_candidates(ctx, s, prev)
+        worst = int(cand_fail.max()) if cand_fail.size else 0
+        if cand.z.size == 0:
             return None, _name(worst or CODE["clearance"]), 0
+        # the roll (the costly solve) is found lazily: candidates in the order of the cost they
+        # would have unrolled, in growing batches, until the beam is full
+        proxy = np.round(self.checker.cost(cand.unrolled(ctx, self.robot)), 12)
+        order = np.argsort(proxy, kind="stable")
+        sel = _Selection()
+        n_children = 0
+        # the start is the robot at rest (METHOD 5, step 1): one configuration, the cheapest
+        width = self.cfg.beam_width if prev is not None else 1
+        size = 4 * self.cfg.beam_width
+        start = 0
+        while start < order.size and len(sel.q) < width:
+            stop = _tie_end(proxy[order], min(start + size, order.size))
+            idx = order[start:stop]
+            start, size = stop, 2 * size
+            poses, f = self._rolled(ctx, cand.subset(idx), prev)
+            worst = max(worst, int(f.max()) if f.size else 0)
+            poses = poses[f == 0]
+            if poses.shape[0] == 0:
+                continue
+            w, n = self._place(poses, prev, sel, width, stats)
+            worst, n_children = max(worst, w), n_children + n
+        stats["candidates"] += n_children
+        if not sel.q:
+            return None, _name(worst) if sel.sweep_failed == 0 else "sweep", n_children
+        q = np.asarray(sel.q)
+        costs = np.asarray(sel.cost)
+        par = np.asarray(sel.parent, dtype=np.intp)
+        tot = costs + (prev.total[par] if prev is not None else 0.0)
+        return _Beam(q, par, costs, tot), "", n_children
+
+    def _place(
+        self,
+        poses: FloatArray,
+        prev: _Beam | None,
+        sel: _Selection,
+        width: int,
+        stats: dict[str, float],
+    ) -> tuple[int, int]:
+        """Check the bases of rolled poses, place their flippers cheapest pose first and add
+        the best children to ``sel``. Returns the deepest failure seen and the child count."""
+        worst = 0
         base = self.checker.base_parts(skeleton(poses, self.robot))
         bfail = first_failure([p.fail for p in base])
         if (bfail != 0).any():
-            worst = max(worst, int(bfail.max()))
+            worst = int(bfail.max())
             keep = bfail == 0
             poses = poses[keep]
             base = (base[0].subset(keep), base[1].subset(keep), base[2].subset(keep))
         if poses.shape[0] == 0:
-            return None, _name(worst), 0
+            return worst, 0
         # children's cost is their pose's cost and each beam bucket holds one pose: place the
         # flippers of the cheapest poses first and stop as soon as the beam is full
         pcost = self.checker.cost(poses)
@@ -185,19 +225,13 @@ class Planner:
         lead[first] = True
         order = np.concatenate([order[lead], order[~lead]])
         rank = np.column_stack([np.round(pcost, 12), np.round(np.abs(poses[:, ROLL]), 9)])[order]
-        sel = _Selection()
         n_children = 0
         size = self.cfg.beam_width
         start = 0
-        # the start is the robot at rest (METHOD 5, step 1): one configuration, the cheapest
-        width = self.cfg.beam_width if prev is not None else 1
         while start < order.size and len(sel.q) < width:
-            stop = min(start + size, order.size)
-            while stop < order.size and (rank[stop] == rank[stop - 1]).all():
-                stop += 1  # never split equals (mirror images) between batches
+            stop = _tie_end(rank, min(start + size, order.size))
             idx = order[start:stop]
-            start = stop
-            size *= 2
+            start, size = stop, 2 * size
             sub = poses[idx]
             sub_base = (base[0].subset(idx), base[1].subset(idx), base[2].subset(idx))
             contacts, blocked = self._flipper_contacts(sub)
@@ -212,14 +246,7 @@ class Planner:
                 worst = max(worst, int(a.fail.max()))
                 continue
             self._select(sel, children, parent, a, good, prev, stats, width)
-        stats["candidates"] += n_children
-        if not sel.q:
-            return None, _name(worst) if sel.sweep_failed == 0 else "sweep", n_children
-        q = np.asarray(sel.q)
-        costs = np.asarray(sel.cost)
-        par = np.asarray(sel.parent, dtype=np.intp)
-        tot = costs + (prev.total[par] if prev is not None else 0.0)
-        return _Beam(q, par, costs, tot), "", n_children
+        return worst, n_children
 
     def _assess_children(
         self,
@@ -262,13 +289,14 @@ class Planner:
         cost = ck.cost(poses)[pose_of]
         return Assessment(fail, clear, sup_l, sup_r, margin, cost)
 
-    def _poses(
+    def _pose_candidates(
         self, ctx: _Leg, s: float, prev: _Beam | None
-    ) -> tuple[FloatArray, NDArray[np.int16]]:
-        """Pose candidates (M, NQ; flipper angles NaN) and their failed check (0 = ok)."""
+    ) -> tuple[_Unrolled, NDArray[np.int16]]:
+        """Unrolled pose candidates (reference side, its S2, pitch) that pass the cheap
+        prefilter, and the failed checks of those that did not."""
         cfg, g, lim = self.cfg, self.robot.geometry, self.robot.limits
-        out_q: list[FloatArray] = []
-        out_f: list[NDArray[np.int16]] = []
+        parts: list[_Unrolled] = []
+        fails: list[NDArray[np.int16]] = []
         left = np.array([-ctx.d[1], ctx.d[0]])
         centre = ctx.start + s * ctx.d
         for side in (1, -1):
@@ -276,9 +304,9 @@ class Planner:
             d_p = float(self.grid.at(np.array(ph[0]), np.array(ph[1])))
             if not math.isfinite(d_p):
                 inside = bool(self.grid.inside(np.array(ph[0]), np.array(ph[1])))
-                code = CODE["unknown_cell"] if inside else CODE["outside_map"]
-                out_f.append(np.array([code], np.int16))
-                out_q.append(np.full((1, NQ), np.nan))
+                fails.append(
+                    np.array([CODE["unknown_cell" if inside else "outside_map"]], np.int16)
+                )
                 continue
             zs = [d_p + k * cfg.height_step for k in range(cfg.height_samples)]
             if prev is not None:
@@ -313,25 +341,28 @@ class Planner:
                 zz.extend([float(z[i])] * cands.size)
                 pp.extend(cands.tolist())
             if not pp:
-                out_f.append(np.array([CODE["pitch_range"]], np.int16))
-                out_q.append(np.full((1, NQ), np.nan))
+                fails.append(np.array([CODE["pitch_range"]], np.int16))
                 continue
             zz_a, pp_a = np.asarray(zz), np.asarray(pp)
             pre = self._prefilter(ctx, side, ph, d_p, zz_a, pp_a, prev)
-            if not (pre == 0).any():
-                out_f.append(pre)
-                out_q.append(np.full((pre.size, NQ), np.nan))
-                continue
             keep = pre == 0
-            out_f.append(pre[~keep])
-            out_q.append(np.full(((~keep).sum(), NQ), np.nan))
-            q, f = self._roll(ctx, side, ph, zz_a[keep], pp_a[keep])
-            out_q.append(q)
-            out_f.append(f)
-        if not out_q:
-            return np.zeros((0, NQ)), np.zeros(0, np.int16)
-        q = np.concatenate(out_q)
-        f = np.concatenate(out_f)
+            fails.append(pre[~keep])
+            n = int(keep.sum())
+            parts.append(_Unrolled(np.full(n, side), np.tile(ph, (n, 1)), zz_a[keep], pp_a[keep]))
+        fail = np.concatenate(fails) if fails else np.zeros(0, np.int16)
+        return _Unrolled.join(parts), fail
+
+    def _rolled(
+        self, ctx: _Leg, cand: _Unrolled, prev: _Beam | None
+    ) -> tuple[FloatArray, NDArray[np.int16]]:
+        """Poses (M, NQ; flipper angles NaN) of unrolled candidates with the roll of first
+        contact, and their failed check (0 = ok)."""
+        q = np.full((cand.z.size, NQ), np.nan)
+        f = np.zeros(cand.z.size, np.int16)
+        for side in (1, -1):
+            m = cand.side == side
+            if m.any():
+                q[m], f[m] = self._roll(ctx, side, cand.ph[m][0], cand.z[m], cand.pitch[m])
         # some parent must reach the pose within the per-step bounds (roll now known)
         if prev is not None and (f == 0).any():
             ok = np.nonzero(f == 0)[0]
@@ -686,6 +717,45 @@ class Planner:
         return self._result(beams, ctx, stats, t0, ref)
 
 
+@dataclass(frozen=True)
+class _Unrolled:
+    """Pose candidates before their roll is solved: reference side (+1 left, -1 right),
+    its S2's ground position (M, 2), height (M,) and pitch (M,)."""
+
+    side: NDArray[np.intp]
+    ph: FloatArray
+    z: FloatArray
+    pitch: FloatArray
+
+    @staticmethod
+    def join(parts: list[_Unrolled]) -> _Unrolled:
+        if not parts:
+            return _Unrolled(np.zeros(0, np.intp), np.zeros((0, 2)), np.zeros(0), np.zeros(0))
+        return _Unrolled(
+            np.concatenate([p.side for p in parts]),
+            np.concatenate([p.ph for p in parts]),
+            np.concatenate([p.z for p in parts]),
+            np.concatenate([p.pitch for p in parts]),
+        )
+
+    def subset(self, idx: NDArray[np.intp]) -> _Unrolled:
+        return _Unrolled(self.side[idx], self.ph[idx], self.z[idx], self.pitch[idx])
+
+    def unrolled(self, ctx: _Leg, robot: RobotModel) -> FloatArray:
+        """The poses at zero roll (M, NQ): what the lazy roll is ordered by."""
+        p_ref = np.column_stack([self.ph, self.z])
+        zero = np.zeros(self.z.size)
+        yaw = np.full(self.z.size, ctx.yaw)
+        q = np.zeros((self.z.size, NQ))
+        for side in (1, -1):
+            m = self.side == side
+            q[m, OX : OZ + 1] = origin_from_reference(
+                p_ref[m], side, yaw[m], self.pitch[m], zero[m], robot
+            )
+        q[:, YAW], q[:, PITCH] = yaw, self.pitch
+        return q
+
+
 @dataclass
 class _Selection:
     """The beam being filled during one step."""
@@ -722,6 +792,14 @@ def _dedup(values: FloatArray, quantum: float) -> FloatArray:
     v = v[np.isfinite(v)]
     _, first = np.unique(np.floor(v / quantum + 0.5), return_index=True)
     return np.sort(v[first])
+
+
+def _tie_end(rank: NDArray[np.float64], stop: int) -> int:
+    """``stop`` moved past every entry equal to the one before it (``rank`` rows in order),
+    so that equals, such as mirror images, are never split between batches."""
+    while stop < rank.shape[0] and np.all(rank[stop] == rank[stop - 1]):
+        stop += 1
+    return stop
 
 
 def _buckets(cfg: PlannerConfig, q: FloatArray) -> FloatArray:
