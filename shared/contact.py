@@ -119,8 +119,8 @@ def vertical_first_contact(
 
 @dataclass(frozen=True)
 class SegmentGaps:
-    """Exact z - D along segments over nearest-cell terrain, per segment (N,) and the touching
-    points (N, P, 2) with their mask (N, P): ends of every touching stretch."""
+    """Exact z - D along segments over nearest-cell terrain, per segment (N,), and the first
+    and last touching points (N, 2, 2) with their mask (N, 2)."""
 
     min_gap: FloatArray
     unknown: NDArray[np.bool_]
@@ -132,7 +132,7 @@ class SegmentGaps:
 def segment_gaps(grid: Grid, a: FloatArray, b: FloatArray, eps: float) -> SegmentGaps:
     """Minimum of z - D over whole segments a -> b (N, 3), exactly: within each crossed cell z
     is linear, so its minimum is at an end of the cell's interval. A segment point with
-    z <= D + eps touches; the touching stretches' ends are returned as touching points."""
+    z <= D + eps touches; the first and the last touching points are returned."""
     a = np.asarray(a, dtype=np.float64).reshape(-1, 3)
     b = np.asarray(b, dtype=np.float64).reshape(-1, 3)
     n = a.shape[0]
@@ -163,13 +163,20 @@ def segment_gaps(grid: Grid, a: FloatArray, b: FloatArray, eps: float) -> Segmen
     dz = np.where(np.abs(z_out - z_in) < 1e-15, 1.0, z_out - z_in)
     t_c = t_in + np.clip((thr - z_in) / dz, 0.0, 1.0) * (t_out - t_in)
     tt = np.concatenate([t_in, t_out, t_c], axis=1)
-    xy = a[:, None, :2] + tt[:, :, None] * d[:, None, :]
+    ok = np.concatenate([ok_in, ok_out, cross], axis=1)
+    # on a straight segment a linear function (a support function, a hull edge) is extreme at
+    # the first or the last touching point: those two stand for the whole touching set
+    t_first = np.where(ok, tt, np.inf).min(axis=1)
+    t_last = np.where(ok, tt, -np.inf).max(axis=1)
+    touch = np.isfinite(t_first)
+    ends = np.where(touch[:, None], np.stack([t_first, t_last], axis=1), 0.0)
+    xy = a[:, None, :2] + ends[:, :, None] * d[:, None, :]
     return SegmentGaps(
         gap.min(axis=1),
         unknown.any(axis=1),
         outside.any(axis=1),
         xy,
-        np.concatenate([ok_in, ok_out, cross], axis=1),
+        np.stack([touch, touch], axis=1),
     )
 
 

@@ -107,6 +107,7 @@ class Planner:
         self.cfg = cfg
         self.checker = Checker(self.grid, robot, cfg)
         self.eps_u = inflated.resolution
+        self._width = cfg.beam_width
 
     # ----------------------------------------------------------------------------------------
     def plan(
@@ -132,7 +133,7 @@ class Planner:
         if len(s_values) > 1 and s_values[-1] - s_values[-2] < 1e-9:
             s_values.pop(-2)
 
-        beams: list[_Beam] = []
+        first: list[_Beam] = []
         if start_configuration is not None:
             q0 = np.asarray(start_configuration, dtype=np.float64).reshape(1, NQ)
             a0 = self.checker.assess(q0)
@@ -142,15 +143,38 @@ class Planner:
                 )
             s0 = float((q0[0, OX : OY + 1] - ctx.start) @ d)
             s_values = [s0] + [s for s in s_values if s > s0 + 1e-9]
-            beams.append(_Beam(q0, np.array([-1]), a0.cost, a0.cost.copy()))
+            first.append(_Beam(q0, np.array([-1]), a0.cost, a0.cost.copy()))
         stats = {"steps": 0.0, "candidates": 0.0, "sweeps": 0.0}
+        # a narrow beam first; after a refusal, the search again with each wider beam: the
+        # answer is a refusal only when the widest beam has no partial path left either
+        widths = [self.cfg.beam_width, *self.cfg.retry_beam_widths]
+        result: PlanResult | None = None
+        for width in sorted(set(widths)):
+            self._width = width
+            stats["beam_width"] = float(width)
+            result = self._search(ctx, s_values, list(first), stats, t0)
+            if result.ok or (result.refusal is not None and result.refusal.check == "time_budget"):
+                break
+            log.debug("beam %d refused (%s); widening", width, result.refusal)
+        assert result is not None
+        return result
+
+    def _search(
+        self,
+        ctx: _Leg,
+        s_values: list[float],
+        beams: list[_Beam],
+        stats: dict[str, float],
+        t0: float,
+    ) -> PlanResult:
+        """One beam search at width ``self._width`` over the steps ``s_values``."""
         for k, s in enumerate(s_values):
             if k == 0 and beams:
                 continue
             if time.perf_counter() - t0 > self.cfg.time_budget:
                 return self._refuse(beams, ctx, s, "time_budget", stats, t0)
             prev = beams[-1] if beams else None
-            beam, worst, n_cand = self._step(ctx, s, prev, stats)
+            beam, worst, _ = self._step(ctx, s, prev, stats)
             stats["steps"] += 1
             if beam is None:
                 return self._refuse(beams, ctx, s, worst, stats, t0)
@@ -172,8 +196,8 @@ class Planner:
         sel = _Selection()
         n_children = 0
         # the start is the robot at rest (METHOD 5, step 1): one configuration, the cheapest
-        width = self.cfg.beam_width if prev is not None else 1
-        size = 4 * self.cfg.beam_width
+        width = self._width if prev is not None else 1
+        size = 4 * self._width
         start = 0
         while start < order.size and len(sel.q) < width:
             stop = _tie_end(proxy[order], min(start + size, order.size))
@@ -226,7 +250,7 @@ class Planner:
         order = np.concatenate([order[lead], order[~lead]])
         rank = np.column_stack([np.round(pcost, 12), np.round(np.abs(poses[:, ROLL]), 9)])[order]
         n_children = 0
-        size = self.cfg.beam_width
+        size = self._width
         start = 0
         while start < order.size and len(sel.q) < width:
             stop = _tie_end(rank, min(start + size, order.size))
@@ -611,7 +635,7 @@ class Planner:
         while sel.room(width, rank[pos] if pos < cand.size else None) and pos < cand.size:
             batch: list[int] = []
             seen: set[tuple[float, ...]] = set()
-            while pos < cand.size and len(batch) < 2 * cfg.beam_width:
+            while pos < cand.size and len(batch) < 2 * self._width:
                 key = tuple(bucket[pos].tolist())
                 if key not in sel.taken and key not in seen:
                     batch.append(pos)
@@ -803,19 +827,25 @@ def _tie_end(rank: NDArray[np.float64], stop: int) -> int:
 
 
 def _buckets(cfg: PlannerConfig, q: FloatArray) -> FloatArray:
-    """Beam buckets (N, 4): height of S_middle,2, pitch, the sign of the roll and, when the roll
-    is zero, the sign of the flippers' left-right difference: a configuration and its mirror
-    image are always in different buckets, so both survive or neither does."""
+    """Beam buckets (N, 6): height of S_middle,2, pitch, the sign of the roll and, when the roll
+    is zero, the sign of the flippers' left-right difference (a configuration and its mirror
+    image are always in different buckets, so both survive or neither does), and the front
+    and rear flipper postures (so lifting a flipper early survives beside following contact).
+    Unplaced flippers (NaN) count as 0."""
     level = np.abs(q[:, ROLL]) < 1e-9
     sign = np.where(level, 0.0, np.sign(q[:, ROLL]))
     lr = q[:, ALPHA_L] + q[:, BETA_L] - q[:, ALPHA_R] - q[:, BETA_R]
     lr_sign = np.where(level & (np.abs(lr) > 1e-9), np.sign(lr), 0.0)
+    front = np.nan_to_num(0.5 * (q[:, ALPHA_L] + q[:, ALPHA_R]))
+    rear = np.nan_to_num(0.5 * (q[:, BETA_L] + q[:, BETA_R]))
     return np.column_stack(
         [
             np.floor(q[:, OZ] / cfg.bucket_height),
             np.floor(q[:, PITCH] / cfg.bucket_pitch),
             sign,
             lr_sign,
+            np.floor(front / cfg.bucket_flipper),
+            np.floor(rear / cfg.bucket_flipper),
         ]
     )
 

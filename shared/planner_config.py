@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -28,14 +29,16 @@ class PlannerConfig(BaseModel):
         (-0.03, -0.02, -0.01, 0.0, 0.01, 0.02, 0.03), description="previous S2 height + these"
     )
     beam_width: int = Field(
-        6,
-        ge=1,
-        le=1000,
-        description="partial paths kept per step (METHOD suggests 30; 6 crosses"
-        " step:angle=20 at a fifth of the time)",
+        6, ge=1, le=1000, description="partial paths kept per step in the first search"
+    )
+    retry_beam_widths: tuple[Annotated[int, Field(ge=1, le=1000)], ...] = Field(
+        (20,), description="wider beams searched again, in turn, after a refusal"
     )
     bucket_height: float = Field(0.01, gt=0, description="beam bucket of S_middle,2 height (m)")
     bucket_pitch: float = Field(5 * DEG, gt=0, description="beam bucket of pitch (rad)")
+    bucket_flipper: float = Field(
+        15 * DEG, gt=0, description="beam bucket of the front / rear flipper posture (rad)"
+    )
     forward_speed: float = Field(0.05, gt=0, description="nominal speed: step duration (m/s)")
     max_step_pitch: float = Field(15 * DEG, gt=0)
     max_step_roll: float = Field(10 * DEG, gt=0)
