@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 FloatArray = NDArray[np.float64]
 _BIG = 1.0e3  # metres: height used for unknown / outside cells (a blocking column)
 _EDGE = 1.0e-9  # metres: tolerance of boundary comparisons
+_ON_EDGE = 1.0e-7  # cells: a point this near a cell boundary lies on it
 
 
 @dataclass(frozen=True)
@@ -129,6 +130,29 @@ class SegmentGaps:
     touch: NDArray[np.bool_]
 
 
+def _closed_cell_max(
+    grid: Grid, xy: FloatArray
+) -> tuple[FloatArray, NDArray[np.bool_], NDArray[np.bool_]]:
+    """Highest D over the cells whose closed squares hold each point (..., 2): one cell, or
+    two or four on a boundary (within _ON_EDGE cells). Also whether any is unknown / outside."""
+    h = grid.resolution
+    v = np.stack([(xy[..., 1] - grid.origin[1]) / h, (xy[..., 0] - grid.origin[0]) / h], -1)
+    lo = np.rint(v - _ON_EDGE).astype(np.intp)
+    hi = np.rint(v + _ON_EDGE).astype(np.intp)
+    rows, cols = grid.d.shape
+    best = np.full(xy.shape[:-1], -np.inf)
+    unknown = np.zeros(xy.shape[:-1], bool)
+    outside = np.zeros(xy.shape[:-1], bool)
+    for r in (lo[..., 0], hi[..., 0]):
+        for c in (lo[..., 1], hi[..., 1]):
+            inside = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
+            d = grid.d[np.where(inside, r, 0), np.where(inside, c, 0)]
+            outside |= ~inside
+            unknown |= inside & np.isnan(d)
+            best = np.where(inside & ~np.isnan(d), np.maximum(best, d), best)
+    return best, unknown, outside
+
+
 def segment_gaps(grid: Grid, a: FloatArray, b: FloatArray, eps: float) -> SegmentGaps:
     """Minimum of z - D over whole segments a -> b (N, 3), exactly: within each crossed cell z
     is linear, so its minimum is at an end of the cell's interval. A segment point with
@@ -162,8 +186,20 @@ def segment_gaps(grid: Grid, a: FloatArray, b: FloatArray, eps: float) -> Segmen
     cross = ok_in ^ ok_out
     dz = np.where(np.abs(z_out - z_in) < 1e-15, 1.0, z_out - z_in)
     t_c = t_in + np.clip((thr - z_in) / dz, 0.0, 1.0) * (t_out - t_in)
-    tt = np.concatenate([t_in, t_out, t_c], axis=1)
-    ok = np.concatenate([ok_in, ok_out, cross], axis=1)
+    # the end points against every cell whose closed square holds them: an end on a cell
+    # boundary (first contacts put flipper tips there) counts for both cells, whichever way
+    # rounding would have sent it
+    end_z = np.stack([a[:, 2], b[:, 2]], axis=1)
+    end_xy = np.stack([a[:, :2], b[:, :2]], axis=1)
+    ed, e_unknown, e_out = _closed_cell_max(grid, end_xy)
+    unknown = unknown.any(axis=1) | e_unknown.any(axis=1)
+    outside = outside.any(axis=1) | e_out.any(axis=1)
+    e_known = ~e_unknown & ~e_out
+    gap = np.minimum(gap.min(axis=1), np.where(e_known, end_z - ed, np.inf).min(axis=1))
+    e_ok = e_known & (end_z <= np.where(e_known, ed, 0.0) + eps)
+    e_t = np.stack([np.zeros(n), length], axis=1)
+    tt = np.concatenate([t_in, t_out, t_c, e_t], axis=1)
+    ok = np.concatenate([ok_in, ok_out, cross, e_ok], axis=1)
     # on a straight segment a linear function (a support function, a hull edge) is extreme at
     # the first or the last touching point: those two stand for the whole touching set
     t_first = np.where(ok, tt, np.inf).min(axis=1)
@@ -172,9 +208,9 @@ def segment_gaps(grid: Grid, a: FloatArray, b: FloatArray, eps: float) -> Segmen
     ends = np.where(touch[:, None], np.stack([t_first, t_last], axis=1), 0.0)
     xy = a[:, None, :2] + ends[:, :, None] * d[:, None, :]
     return SegmentGaps(
-        gap.min(axis=1),
-        unknown.any(axis=1),
-        outside.any(axis=1),
+        gap,
+        unknown,
+        outside,
         xy,
         np.stack([touch, touch], axis=1),
     )

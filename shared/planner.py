@@ -101,7 +101,6 @@ class Planner:
     """Plans over one inflated map for one robot with one configuration."""
 
     def __init__(self, inflated: ElevationMap, robot: RobotModel, cfg: PlannerConfig) -> None:
-        self.map = inflated
         self.grid = Grid(np.asarray(inflated.heights), inflated.resolution, inflated.origin)
         self.robot = robot
         self.cfg = cfg
@@ -878,13 +877,4 @@ def _finite_point(p: tuple[float, float], name: str) -> tuple[float, float]:
     return x, y
 
 
-__all__ = [
-    "Planner",
-    "PlanResult",
-    "Refusal",
-    "PlanInputError",
-    "ALPHA_L",
-    "ALPHA_R",
-    "BETA_L",
-    "BETA_R",
-]
+__all__ = ["Planner", "PlanResult", "Refusal", "PlanInputError"]
