@@ -629,7 +629,9 @@ class Planner:
         )
         cand = good[order]
         bucket = _buckets(cfg, children[cand])
-        rank = np.column_stack([np.round(cost, 12), np.round(roll, 9), np.round(change, 9)])[order]
+        rank = np.column_stack(
+            [np.round(cost, 12), np.round(roll, 9), np.round(change, 9), np.round(hs, 9)]
+        )[order]
         pos = 0
         while sel.room(width, rank[pos] if pos < cand.size else None) and pos < cand.size:
             batch: list[int] = []
@@ -850,9 +852,13 @@ def _buckets(cfg: PlannerConfig, q: FloatArray) -> FloatArray:
 
 
 def _high_side_flippers(q: FloatArray) -> FloatArray:
-    """Flipper angles (N, 4) as (front high, front low, rear high, rear low), the high side
-    being the one the roll raises (left for roll >= 0): invariant under mirroring."""
-    left_high = q[:, ROLL] >= 0
+    """Flipper angles (N, 4) as (front high, front low, rear high, rear low): the high side is
+    the one the roll raises or, with zero roll, the one with the larger flippers (front first):
+    invariant under mirroring."""
+    roll = np.where(np.abs(q[:, ROLL]) < 1e-9, 0.0, q[:, ROLL])
+    lr = np.round(q[:, ALPHA_L] + q[:, BETA_L] - q[:, ALPHA_R] - q[:, BETA_R], 9)
+    front = np.round(q[:, ALPHA_L] - q[:, ALPHA_R], 9)
+    left_high = (roll > 0) | ((roll == 0) & ((lr > 0) | ((lr == 0) & (front >= 0))))
     return np.column_stack(
         [
             np.where(left_high, q[:, ALPHA_L], q[:, ALPHA_R]),

@@ -80,11 +80,6 @@ def _low_side_block(mirror: bool) -> ElevationMap:
     return ElevationMap(h[::-1] if mirror else h, res, (float(xs[0]), float(ys[0])))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known defect (issue 2 open): the beams are mirror images for the first 43 of 67 "
-    "steps; a decision near a check threshold then goes differently on the two sides",
-)
 def test_mirrored_terrain_gives_a_mirrored_plan() -> None:
     a = _plan(_low_side_block(False), (0.0, 0.0), (1.0, 0.0))
     b = _plan(_low_side_block(True), (0.0, 0.0), (1.0, 0.0))
