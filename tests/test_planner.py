@@ -95,11 +95,6 @@ def test_mirrored_terrain_gives_a_mirrored_plan() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="known defect (issue 2 open): the plan crosses, but the independent validator finds "
-    "config 83 (coming down) unsupported on the right (gap 6.8 mm > eps 5 mm) and unstable",
-)
 def test_default_scenario_goes_up_across_and_down() -> None:
     emap = load_map("step:angle=20", (0.0, 0.0), (1.5, 0.0))
     r = _plan(emap, (0.0, 0.0), (1.5, 0.0))
