@@ -29,7 +29,7 @@ demo: bootstrap
 	@echo "demo: plan $(DEMO)/plan.json, figure $(DEMO)/plan.png"
 
 test: bootstrap
-	$(BIN)/ruff check $(LINT_PATHS) && $(BIN)/mypy $(TYPE_PATHS) && $(BIN)/pytest -q
+	$(BIN)/ruff check $(LINT_PATHS) && $(BIN)/mypy $(TYPE_PATHS) && $(BIN)/pytest -q -n 2 --dist loadgroup
 
 lint: bootstrap
 	$(BIN)/ruff check $(LINT_PATHS)

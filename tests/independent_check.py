@@ -73,7 +73,7 @@ ANGLE_KEYS = ("yaw", "pitch", "roll", "alpha_l", "alpha_r", "beta_l", "beta_r")
 FLIPPER_KEYS = ("alpha_l", "alpha_r", "beta_l", "beta_r")
 
 CONSISTENCY_TOL = 0.001  # m
-STABILITY_TOL = 0.001  # m
+STABILITY_TOL = 0.001  # m, plus half a cell: touching stretches end between samples
 LIMIT_SLACK = 1e-9
 
 
@@ -246,16 +246,16 @@ def body_points(
         p = _segment(sk[a], sk[b], seg_step, None if origin is None else (resolution, origin))
         pts.append(p)
         part.append(np.full(len(p), k, dtype=np.intp))
+    # the belly: lines parallel to the tracks at most one cell apart, each sampled like a
+    # segment (with every cell-boundary crossing when the grid is known)
     g = robot.geometry
-    na = max(2, int(math.ceil(g.base_length / resolution - 1e-12)) + 1)
     nb = max(2, int(math.ceil(g.track_separation / resolution - 1e-12)) + 1)
-    ua = np.linspace(0.0, 1.0, na)
-    ub = np.linspace(0.0, 1.0, nb)
-    A, B = np.meshgrid(ua, ub, indexing="ij")
-    r2 = sk["r2"]
-    along = sk["r1"] - r2
-    across = sk["l2"] - r2
-    belly = r2[None, :] + A.reshape(-1, 1) * along[None, :] + B.reshape(-1, 1) * across[None, :]
+    lines = []
+    for u in np.linspace(0.0, 1.0, nb)[1:-1]:
+        a = sk["r2"] + u * (sk["l2"] - sk["r2"])
+        b = sk["r1"] + u * (sk["l1"] - sk["r1"])
+        lines.append(_segment(a, b, seg_step, None if origin is None else (resolution, origin)))
+    belly = np.concatenate(lines) if lines else np.zeros((0, 3))
     pts.append(belly)
     part.append(np.full(len(belly), 6, dtype=np.intp))
     return np.concatenate(pts), np.concatenate(part)
@@ -420,7 +420,7 @@ def _config_check(
     cog = pose.o + pose.rot @ np.asarray(robot.cog_body, dtype=np.float64)
     if touching.any():
         margin = support_margin(pts[touching, :2], cog[:2])
-        if margin < -STABILITY_TOL:
+        if margin < -(STABILITY_TOL + 0.5 * elevation.resolution):
             problems.append(
                 f"stability: centre of gravity (x={cog[0]:.3f}, y={cog[1]:.3f}) projects "
                 f"{-margin * 1000:.1f} mm outside the support polygon of the touching points"
