@@ -9,6 +9,7 @@ from functools import cache
 import numpy as np
 import pytest
 
+from shared.checks import CHECKS
 from shared.elevation import ElevationMap
 from shared.inflation import inflate_map
 from shared.kinematics import ALPHA_L, ALPHA_R, BETA_L, BETA_R, OY, PITCH, ROLL
@@ -107,26 +108,51 @@ def test_default_scenario_goes_up_across_and_down() -> None:
     assert z[0] == pytest.approx(0.035, abs=1e-6) and z[-1] == pytest.approx(0.035, abs=1e-3)
 
 
-AUTHORS_CASES = {
-    # name: expected outcome (checked by hand; see the README's "Authors' maps" section)
-    "step_0": "plan",
-    "ramp_10": "plan",
-}
+# Every one of the authors' 31 maps, start at the origin, goal at the run's end: each gets a
+# valid plan that also passes the independent validator (``_plan``). None is refused: with
+# the lift-early flipper variants and the 20-wide retry, each of the paper's obstacles is
+# crossable within the robot's limits.
+AUTHORS_MAPS = sorted(
+    [f"{kind}_{angle}" for kind in ("step", "ramp", "iramp") for angle in range(0, 50, 5)]
+    + ["con_ramp"]
+)
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="known defect (issue 2 open): step_0 is refused (stability at s = 0.48 m) and "
-    "ramp_10 fails; neither refusal has been checked by hand yet",
-)
-@pytest.mark.parametrize("name", sorted(AUTHORS_CASES))
+@pytest.mark.parametrize("name", AUTHORS_MAPS)
 def test_authors_maps(name: str) -> None:
     folder = shared_data_dir() / "star-center-maps"
     if not folder.is_dir():
         pytest.skip(f"the authors' maps are not at {folder}")
     emap = load_authors_png(folder / f"{name}.png")
     r = _plan(emap, (0.0, 0.0), (authors_run_end(name), 0.0))
-    assert (r.ok and AUTHORS_CASES[name] == "plan") or (
-        not r.ok and r.refusal is not None and r.refusal.check == AUTHORS_CASES[name]
-    ), r.refusal
+    assert r.ok, r.refusal
+    assert r.s[-1] == pytest.approx(authors_run_end(name))
+
+
+def _flat_with(res: float = 0.01) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    xs = np.arange(-50, 151) * res
+    ys = np.arange(-50, 51) * res
+    x, y = np.meshgrid(xs, ys)
+    return np.zeros_like(x), x, y
+
+
+@pytest.mark.parametrize("what", ["wall", "unknown"])
+def test_refusal_says_where_and_why(what: str) -> None:
+    """A 30 cm wall, or a strip of unknown cells, across the path at x = 0.6 m: no valid
+    path; the refusal names a check, happens before the obstacle, and the partial path that
+    comes with it is valid up to there."""
+    h, x, _ = _flat_with()
+    band = (x >= 0.6) & (x < 0.7)
+    h = np.where(band, 0.3 if what == "wall" else np.nan, h)
+    emap = ElevationMap(h, 0.01, (-0.5, -0.5))
+    r = _plan(emap, (0.0, 0.0), (1.2, 0.0))
+    assert not r.ok and r.refusal is not None
+    assert r.refusal.check in CHECKS
+    front_reach = 0.145 + 0.135 + 0.035  # base + front flipper + radius ahead of S_middle,2
+    assert 0.6 - front_reach - 0.05 < r.refusal.s < 0.6
+    assert r.refusal.position == pytest.approx((r.refusal.s, 0.0))
+    assert r.configurations.shape[0] >= 2
+    assert (r.assessment.fail == 0).all()
+    if what == "unknown":
+        assert np.isfinite(r.assessment.clearance).all()
