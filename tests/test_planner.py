@@ -127,7 +127,9 @@ def test_authors_maps(name: str) -> None:
     emap = load_authors_png(folder / f"{name}.png")
     r = _plan(emap, (0.0, 0.0), (authors_run_end(name), 0.0))
     assert r.ok, r.refusal
-    assert r.s[-1] == pytest.approx(authors_run_end(name))
+    # the reference side's S2 ends on its track line at the goal; S_middle,2 sits beside it,
+    # moved along the heading by (w / 2) sin(pitch) sin(roll): at most a few millimetres
+    assert r.s[-1] == pytest.approx(authors_run_end(name), abs=0.005)
 
 
 def _flat_with(res: float = 0.01) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
