@@ -150,6 +150,12 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--figure", type=Path, help="where to write a figure of the plan (PNG)")
     p.add_argument("-v", "--verbose", action="count", default=0, help="debug logging")
     p.set_defaults(func=_cmd_plan)
+    from shared.operator_cli import add_operator_commands
+
+    add_operator_commands(sub)
+    from shared.demo import add_demo_command
+
+    add_demo_command(sub)
     return parser
 
 

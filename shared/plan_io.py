@@ -155,8 +155,12 @@ def plan_to_dict(
     goal: tuple[float, float],
     step: float,
     cfg: PlannerConfig,
+    map_sha256: str | None = None,
 ) -> dict[str, Any]:
     """The plan document of a valid result (see ``docs/plan-format.md``).
+
+    ``map_sha256`` gives the raw map's identity when ``emap`` is only known by it (the
+    planner service receives the inflated map and the raw map's sha256).
 
     ``emap`` is the raw elevation map (its identity goes into the plan), ``inflated`` the map
     the planner searched (it must lie on the same grid). Raises ValueError for a refusal or
@@ -179,7 +183,7 @@ def plan_to_dict(
         "frame": FRAME,
         "map": {
             "source": emap.source,
-            "sha256": emap.sha256(),
+            "sha256": map_sha256 if map_sha256 is not None else emap.sha256(),
             "resolution": float(emap.resolution),
             "shape": [int(rows), int(cols)],
             "origin": _xy(emap.origin),

@@ -1,0 +1,154 @@
+"""``flipper-servo-driver``: drives the servos (``sim`` backend now; ``dynamixel`` later).
+
+- Subscribes ``servo/command`` (latest value); every command is clamped
+  (``services.servo_driver.limits``: track speed, flipper range and rate) and sent at once.
+- Watchdog: no command for ``[servo_driver] watchdog`` s (default 0.1) -> the tracks are
+  commanded to zero (the flippers hold), and ``servo/state`` says ``watchdog: true``.
+- Publishes ``servo/state`` at ``state_rate`` Hz (default 100) with what the servos measure;
+  ``error`` is set when the backend has no fresh state (e.g. the simulated world is gone).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from typing import Any
+
+import numpy as np
+
+from services.servo_driver.backends import make_backend
+from services.servo_driver.core import BackendState, DriverCore, Targets
+from services.servo_driver.limits import limits_of
+from shared.codec import MessageError, decode, encode
+from shared.deployment import DeploymentConfig
+from shared.messages import JOINTS, JointReport, ServoCommand, ServoState
+from shared.robot import load_robot
+from shared.service import LatestValue, ServiceContext, log_limited, main_of
+
+log = logging.getLogger("flipper.servo_driver")
+
+
+def state_message(st: BackendState | None, targets: Targets) -> ServoState:
+    """``servo/state`` of a backend reading (None: nothing measured yet)."""
+    if st is None:
+        zeros = JointReport(current=0.0, voltage=0.0, temperature=0.0, torque_enabled=False)
+        return ServoState(
+            track_left=0.0,
+            track_right=0.0,
+            alpha_l=0.0,
+            alpha_r=0.0,
+            beta_l=0.0,
+            beta_r=0.0,
+            joints={j: zeros for j in JOINTS},
+            error="no state from the servos yet",
+            watchdog=targets.watchdog,
+        )
+    f = st.flippers
+    return ServoState(
+        track_left=st.track_left,
+        track_right=st.track_right,
+        alpha_l=float(f[0]),
+        alpha_r=float(f[1]),
+        beta_l=float(f[2]),
+        beta_r=float(f[3]),
+        joints={
+            j: JointReport(
+                current=float(st.current[i]),
+                voltage=float(st.voltage[i]),
+                temperature=float(st.temperature[i]),
+                torque_enabled=bool(st.torque_enabled[i]),
+                error=st.errors[i],
+            )
+            for i, j in enumerate(JOINTS)
+        },
+        error=st.error,
+        watchdog=targets.watchdog,
+    )
+
+
+def _body(ctx: ServiceContext) -> None:
+    sc = ctx.cfg.servo_driver
+    robot = load_robot(sc.robot)
+    core = DriverCore(limits_of(robot), sc.watchdog, np.zeros(4))
+    backend = make_backend(sc.backend, ctx.session, ctx.keys, sc.joint_state_timeout)
+    commands = LatestValue()
+    sub = ctx.session.declare_subscriber(ctx.keys.servo_command, commands.callback)
+    pub = ctx.session.declare_publisher(ctx.keys.servo_state, express=True)
+    period = 1.0 / sc.state_rate
+    next_tick = time.monotonic()
+    seen = 0
+    fired = False
+    try:
+        while not ctx.stop.is_set():
+            item = commands.wait_newer(seen, timeout=max(0.0, next_tick - time.monotonic()))
+            now = time.monotonic()
+            if item is not None:
+                seen = item.count
+                try:
+                    cmd = decode(item.payload, ServoCommand)
+                    core.on_command(
+                        item.t, cmd.track_left, cmd.track_right, np.array(cmd.flippers())
+                    )
+                except (MessageError, ValueError) as exc:
+                    log_limited(
+                        ctx.log, "command", logging.WARNING, "servo/command ignored: %s", exc
+                    )
+                else:
+                    backend.send(core.targets(now))
+            if now >= next_tick:
+                targets = core.targets(now)
+                backend.send(targets)
+                if targets.watchdog and not fired:
+                    ctx.log.warning(
+                        "watchdog: no command for %.0f ms, tracks stopped", 1e3 * sc.watchdog
+                    )
+                fired = targets.watchdog
+                pub.put(encode(state_message(backend.read(now), targets)))
+                next_tick += period
+                if next_tick < now:
+                    next_tick = now + period
+    finally:
+        # leave the tracks stopped, the flippers where they are
+        try:
+            last = core.targets(time.monotonic())
+            backend.send(Targets(0.0, 0.0, last.flippers, watchdog=True))
+        finally:
+            sub.undeclare()
+            backend.close()
+
+
+def _args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", choices=("sim", "dynamixel"), help="servo backend (default sim)")
+    p.add_argument("--robot", help="robot TOML file (default: the built-in robot)")
+    p.add_argument("--watchdog", type=float, help="s without a command before the tracks stop")
+
+
+def _over(args: argparse.Namespace) -> dict[str, Any]:
+    return {
+        "servo_driver.backend": args.backend,
+        "servo_driver.robot": args.robot,
+        "servo_driver.watchdog": args.watchdog,
+    }
+
+
+def _check(cfg: DeploymentConfig) -> None:
+    load_robot(cfg.servo_driver.robot)
+    if cfg.servo_driver.backend != "sim":
+        raise ValueError(
+            f"servo_driver.backend {cfg.servo_driver.backend!r} is not available yet "
+            "(the Dynamixel backend is a later issue); use sim"
+        )
+
+
+main = main_of(
+    "servo_driver",
+    "Drives the flipper robot's servos with limits and a watchdog.",
+    _body,
+    _args,
+    _over,
+    _check,
+)
+
+if __name__ == "__main__":
+    raise SystemExit(main(None))

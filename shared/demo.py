@@ -1,0 +1,293 @@
+"""The main job: ``flipper demo`` runs the whole system in simulation and writes a run report.
+
+1. Brings the all-in-one simulation up (``compose/sim.launch.toml``, on a free local port so
+   it never collides with another deployment), with the scenario as both the mapper's map and
+   the simulated world's terrain.
+2. Asks the planner for a plan over Zenoh (a plain ``plan`` query).
+3. Hands it to the follower (``follower/execute``) and shows its status line while the
+   robot drives in closed loop.
+4. Records every pose, servo command, servo state and status from the network
+   (:class:`RunRecorder`) and writes the report (``shared.run_report``) into ``--out``.
+
+``flipper demo --replay BAG`` replays a recorded real run instead (pose only: router and
+tracker bridge; the robot is not driven) and writes the tracked path and the pose rate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shared.codec import MessageError, decode
+from shared.keys import Keys
+from shared.messages import (
+    ErrorReply,
+    ExecuteRequest,
+    FollowerStatus,
+    PlanRequest,
+    Pose,
+    ServoCommand,
+    ServoState,
+)
+
+log = logging.getLogger("flipper.demo")
+
+DEFAULT_SCENARIO = "step:angle=20"
+DEFAULT_OUT = Path("out/run")
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nobody listens on now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def local_env(port: int, **sections: dict[str, Any]) -> dict[str, str]:
+    """Environment for services on ``port`` (router and clients), plus section overrides."""
+    endpoint = f"tcp/127.0.0.1:{port}"
+    env = {
+        "FLIPPER_ZENOH__CONNECT": json.dumps([endpoint]),
+        "FLIPPER_ZENOH__ROUTER_LISTEN": json.dumps([endpoint]),
+    }
+    for section, fields in sections.items():
+        for field, value in fields.items():
+            env[f"FLIPPER_{section.upper()}__{field.upper()}"] = (
+                value if isinstance(value, str) else json.dumps(value)
+            )
+    return env
+
+
+class RunRecorder:
+    """Records the run's streams; the callbacks only append (bytes, receive time)."""
+
+    KEYS = ("pose", "command", "state", "status")
+
+    def __init__(self, session: Any, keys: Keys) -> None:
+        self._lock = threading.Lock()
+        self.raw: dict[str, list[tuple[float, bytes]]] = {k: [] for k in self.KEYS}
+        self.t0 = time.monotonic()
+        self._subs = [
+            session.declare_subscriber(keys.tracker_pose, self._cb("pose")),
+            session.declare_subscriber(keys.servo_command, self._cb("command")),
+            session.declare_subscriber(keys.servo_state, self._cb("state")),
+            session.declare_subscriber(keys.follower_status, self._cb("status")),
+        ]
+
+    def _cb(self, name: str) -> Any:
+        def cb(sample: Any) -> None:
+            t = time.monotonic()
+            data = sample.payload.to_bytes()
+            with self._lock:
+                self.raw[name].append((t, data))
+
+        return cb
+
+    def restart(self) -> None:
+        with self._lock:
+            for v in self.raw.values():
+                v.clear()
+            self.t0 = time.monotonic()
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+    def run_log(self) -> Any:
+        """The recorded streams as a ``shared.run_report.RunLog`` (bad messages skipped)."""
+        from shared.run_report import RunLog
+
+        with self._lock:
+            raw = {k: list(v) for k, v in self.raw.items()}
+        t0 = self.t0
+
+        def dec(name: str, kind: Any) -> list[tuple[float, Any]]:
+            out = []
+            for t, data in raw[name]:
+                try:
+                    out.append((t - t0, decode(data, kind)))
+                except MessageError:
+                    continue
+            return out
+
+        poses = dec("pose", Pose)
+        cmds = dec("command", ServoCommand)
+        states = dec("state", ServoState)
+        stats = dec("status", FollowerStatus)
+        return RunLog(
+            pose_t=np.array([t for t, _ in poses], dtype=np.float64),
+            pose_position=np.array([m.position for _, m in poses]).reshape(-1, 3),
+            pose_quaternion=np.array([m.orientation for _, m in poses]).reshape(-1, 4),
+            pose_valid=np.array([m.valid for _, m in poses], dtype=bool),
+            command_t=np.array([t for t, _ in cmds], dtype=np.float64),
+            command_track_left=np.array([m.track_left for _, m in cmds], dtype=np.float64),
+            command_track_right=np.array([m.track_right for _, m in cmds], dtype=np.float64),
+            command_flippers=np.array([m.flippers() for _, m in cmds]).reshape(-1, 4),
+            state_t=np.array([t for t, _ in states], dtype=np.float64),
+            state_track_left=np.array([m.track_left for _, m in states], dtype=np.float64),
+            state_track_right=np.array([m.track_right for _, m in states], dtype=np.float64),
+            state_flippers=np.array([m.flippers() for _, m in states]).reshape(-1, 4),
+            status_t=np.array([t for t, _ in stats], dtype=np.float64),
+            status_state=tuple(m.state for _, m in stats),
+            status_target_index=np.array([m.target_index for _, m in stats], dtype=np.int64),
+            status_progress=np.array([m.progress for _, m in stats], dtype=np.float64),
+            status_reason=tuple(m.reason for _, m in stats),
+        )
+
+
+def run_demo(
+    scenario: str,
+    out: Path,
+    *,
+    start: tuple[float, float] = (0.0, 0.0),
+    goal: tuple[float, float] = (1.5, 0.0),
+    step: float | None = None,
+    live: bool = True,
+    extra_env: dict[str, str] | None = None,
+    timeout: float = 900.0,
+) -> dict[str, Any]:
+    """Bring the simulation up, plan, follow, record, report; returns the summary."""
+    from shared.client import client_session, execute, plan
+    from shared.launcher import Launcher, load_spec
+    from shared.operator_cli import watch_run
+    from shared.plan_io import write_json_atomic
+    from shared.robot import load_robot
+    from shared.run_report import write_run_report
+
+    port = free_port()
+    env = local_env(
+        port,
+        mapper={"map": scenario, "start": list(start), "goal": list(goal)},
+        sim={"map": scenario, "start": [start[0], start[1], 0.0]},
+    )
+    env.update(extra_env or {})
+    spec, cfg_path = load_spec(None)
+    out.mkdir(parents=True, exist_ok=True)
+    t_begin = time.monotonic()
+    with Launcher(spec, cfg_path, env=env, log_dir=out / "logs", out=_ServiceLog()) as launcher:
+        cfg = launcher.cfg
+        keys = Keys(cfg.zenoh.prefix)
+        log.info("all services up in %.1f s (router on port %d)", time.monotonic() - t_begin, port)
+        with client_session(cfg) as session:
+            log.info("asking the planner for a plan %s -> %s over %s", start, goal, scenario)
+            t_plan = time.perf_counter()
+            reply = plan(session, keys, PlanRequest(start=start, goal=goal, step=step), timeout)
+            round_trip = time.perf_counter() - t_plan
+            if isinstance(reply, ErrorReply):
+                raise RuntimeError(f"the planner refused: {reply.error}: {reply.message}")
+            doc = reply.plan_document()
+            write_json_atomic(out / "plan.json", doc)
+            log.info(
+                "plan: %d configurations, planning %.2f s (round trip %.2f s)",
+                len(doc["configurations"]),
+                reply.planning_time,
+                round_trip,
+            )
+            recorder = RunRecorder(session, keys)
+            try:
+                ex = execute(session, keys, ExecuteRequest(plan=doc), timeout=30.0)
+                if isinstance(ex, ErrorReply):
+                    raise RuntimeError(f"the follower refused: {ex.error}: {ex.message}")
+                log.info("following run %s", ex.run_id)
+                last = watch_run(session, keys, ex.run_id, live=live, timeout=timeout)
+                time.sleep(0.3)  # the last states after the stop
+            finally:
+                recorder.close()
+            dead = launcher.dead()
+            run_log = recorder.run_log()
+    robot = load_robot(cfg.follower.robot)
+    summary = write_run_report(
+        doc,
+        run_log,
+        robot,
+        out,
+        extra={
+            "scenario": scenario,
+            "plan_query_round_trip": round_trip,
+            "planning_time": reply.planning_time,
+            "services_died": [f"{n} (exit {c})" for n, c in dead],
+            "final_status": last.model_dump(mode="json", by_alias=True) if last else None,
+        },
+        save_log=True,
+    )
+    return summary
+
+
+class _ServiceLog:
+    """Where the services' prefixed output goes during the demo: the log, at debug level."""
+
+    def write(self, text: str) -> int:
+        for line in text.splitlines():
+            if " WARNING " in line or " ERROR " in line:
+                logging.getLogger("flipper.services").warning("%s", line)
+            else:
+                logging.getLogger("flipper.services").debug("%s", line)
+        return len(text)
+
+    def flush(self) -> None:
+        return None
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from shared.service import setup_logging
+
+    setup_logging("DEBUG" if args.verbose else "INFO")
+    out = Path(args.out)
+    if args.replay is not None:
+        from shared.replay_demo import run_replay_demo
+
+        summary = run_replay_demo(Path(args.replay), out, duration=args.duration)
+        sys.stdout.write(f"flipper demo: replay report in {out} ({summary['poses']} poses)\n")
+        return 0
+    try:
+        summary = run_demo(
+            args.scenario,
+            out,
+            start=tuple(args.start),
+            goal=tuple(args.goal),
+            step=args.step,
+            live=not args.quiet,
+        )
+    except RuntimeError as exc:
+        sys.stderr.write(f"flipper demo: {exc}\n")
+        return 1
+    verdict = "SUCCESS" if summary.get("success") else "FAILED"
+    sys.stdout.write(
+        f"flipper demo: {verdict}: final position error "
+        f"{_mm(summary.get('final_position_error'))}, max lateral error "
+        f"{_mm(summary.get('max_lateral_error'))}, command rate "
+        f"{summary.get('command_rate_hz') or 0:.1f} Hz; report in {out}/ "
+        f"(summary.json, position.png, orientation.png, flippers.png, tracks.png, plan.png)\n"
+    )
+    return 0 if summary.get("success") else 4
+
+
+def _mm(v: Any) -> str:
+    return "n/a" if v is None else f"{1e3 * float(v):.1f} mm"
+
+
+def add_demo_command(sub: Any) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="the main job: run the whole system in simulation and write a run report",
+        description="Start every service in simulation, plan over the scenario through the "
+        "planner service, follow the plan in closed loop, and write a run report.",
+    )
+    p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="MAP (default %(default)s)")
+    p.add_argument("--start", nargs=2, type=float, default=[0.0, 0.0], metavar=("X", "Y"))
+    p.add_argument("--goal", nargs=2, type=float, default=[1.5, 0.0], metavar=("X", "Y"))
+    p.add_argument("--step", type=float, help="planner step (m)")
+    p.add_argument("--out", default=str(DEFAULT_OUT), help="report folder (default %(default)s)")
+    p.add_argument("--replay", metavar="BAG", help="replay a recorded run instead (pose only)")
+    p.add_argument("--duration", type=float, help="--replay: s to record (default: the bag's)")
+    p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.set_defaults(func=_cmd_demo)

@@ -1,0 +1,272 @@
+"""The deployment configuration: every service's settings, typed and validated in one place.
+
+One TOML file per deployment (``compose/*.toml``), one section per service, plus ``[zenoh]``.
+Every field has a default, so an empty file (or none) is the all-in-one simulation on this
+host. Values come, lowest priority first, from: the defaults here, the file
+(``--config FILE`` or ``FLIPPER_CONFIG``), environment variables ``FLIPPER_<SECTION>__<FIELD>``
+(e.g. ``FLIPPER_ZENOH__PREFIX=robots/alpha``), and command-line options. Unknown keys are
+errors, never ignored. All units SI (m, s, rad, m/s, rad/s).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from shared.toml_file import read_toml
+
+__all__ = [
+    "DeploymentConfig",
+    "DeploymentError",
+    "FollowerConfig",
+    "MapperConfig",
+    "PlannerServiceConfig",
+    "ServoDriverConfig",
+    "SimConfig",
+    "TrackerBridgeConfig",
+    "ZenohSettings",
+    "load_deployment",
+]
+
+SERVICE_NAMES = (
+    "router",
+    "mapper",
+    "planner",
+    "tracker_bridge",
+    "follower",
+    "servo_driver",
+    "sim",
+)
+_PREFIX = re.compile(r"[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*\Z")
+
+
+class DeploymentError(ValueError):
+    """A deployment file, variable or option that is not valid; the message names it."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ZenohSettings(_Section):
+    """How a service reaches the others."""
+
+    mode: Literal["client", "peer", "router"] = Field(
+        "client", description="zenoh session mode of the services (the router is always router)"
+    )
+    connect: tuple[str, ...] = Field(
+        ("tcp/127.0.0.1:7447",), description="endpoints to connect to (the router's)"
+    )
+    listen: tuple[str, ...] = Field(
+        (), description="endpoints to listen on (the router: default tcp/127.0.0.1:7447)"
+    )
+    router_listen: tuple[str, ...] = Field(
+        ("tcp/127.0.0.1:7447",), description="what flipper-router listens on"
+    )
+    router_connect: tuple[str, ...] = Field(
+        (), description="other routers the router links to (multi-host deployments)"
+    )
+    prefix: str = Field("flipper", description="key prefix, e.g. robots/alpha")
+    multicast_scouting: bool = Field(False, description="zenoh multicast scouting")
+    lease_ms: int = Field(
+        2000, ge=500, description="transport lease (how fast a frozen peer is seen gone)"
+    )
+    extra: dict[str, Any] = Field(
+        default_factory=dict,
+        description="further zenoh configuration, as dotted keys -> JSON values (e.g. TLS)",
+    )
+
+    @field_validator("prefix")
+    @classmethod
+    def _prefix_ok(cls, v: str) -> str:
+        if not _PREFIX.match(v):
+            raise ValueError(
+                f"prefix {v!r} must be key chunks of letters, digits, _ and - separated by /"
+            )
+        return v
+
+
+class MapperConfig(_Section):
+    map: str = Field("step:angle=20", description="any MAP form `flipper plan` accepts")
+    robot: str | None = Field(None, description="robot file (None: the built-in robot)")
+    start: tuple[float, float] = (0.0, 0.0)
+    goal: tuple[float, float] = (1.5, 0.0)
+
+
+class PlannerServiceConfig(_Section):
+    robot: str | None = None
+    planner_config: str | None = Field(None, description="planner TOML (None: defaults)")
+    workers: int = Field(2, ge=1, le=32, description="plan queries served in parallel")
+    map_wait: float = Field(10.0, gt=0, description="s to wait for a first map at start")
+
+
+class TrackerBridgeConfig(_Section):
+    source: Literal["sim", "replay", "natnet"] = "sim"
+    replay_bag: str | None = Field(None, description="bag file for source=replay")
+    replay_loop: bool = False
+    replay_align: Literal["start", "none"] = Field(
+        "start", description="start: the run's first pose at the origin facing +x"
+    )
+    mocap_to_world: tuple[float, ...] | None = Field(
+        None,
+        description="explicit transform [x, y, z, qx, qy, qz, qw] (instead of replay_align)",
+    )
+    dropout_timeout: float = Field(0.05, gt=0, description="s without a frame: a dropout")
+
+    @field_validator("mocap_to_world")
+    @classmethod
+    def _seven(cls, v: tuple[float, ...] | None) -> tuple[float, ...] | None:
+        if v is not None and (len(v) != 7 or not all(math.isfinite(x) for x in v)):
+            raise ValueError("mocap_to_world is 7 finite numbers [x, y, z, qx, qy, qz, qw]")
+        return v
+
+
+class FollowerConfig(_Section):
+    """METHOD section 6: the follower's behaviour and defaults."""
+
+    robot: str | None = None
+    forward_speed: float = Field(0.05, gt=0, description="m/s at the tracks")
+    yaw_gain: float = Field(1 / 0.3, ge=0, description="1/s: track speed difference per yaw error")
+    flipper_rate: float = Field(2.0, gt=0, description="rad/s flipper command rate limit")
+    pitch_compensation: bool = Field(
+        True,
+        description="true: progress from the measured S2, so the distance the rear wheel "
+        "rolls when pitching (pitch * r along x_B) is driven again; false: subtract it "
+        "(the planner's pivot-about-S2 assumption)",
+    )
+    lateral_gain: float = Field(
+        0.0, ge=0, description="rad of yaw per m of lateral error (0: yaw keeping only)"
+    )
+    lateral_yaw_max: float = Field(
+        math.radians(10), ge=0, description="rad, lateral correction cap"
+    )
+    pose_timeout: float = Field(0.05, gt=0, description="s without a pose: stop")
+    pose_jump: float = Field(0.05, gt=0, description="m between consecutive poses: stop")
+    pose_frozen: float = Field(0.2, gt=0, description="s of identical poses while moving: stop")
+    servo_state_timeout: float = Field(0.1, gt=0, description="s without servo state: stop")
+    stuck_angle: float = Field(math.radians(10), gt=0, description="rad of flipper lag")
+    stuck_time: float = Field(0.5, gt=0, description="s of lag beyond stuck_angle: stop")
+    corridor: float = Field(0.05, gt=0, description="m laterally from the path: stop")
+    start_position_tolerance: float = Field(0.03, gt=0, description="m")
+    start_yaw_tolerance: float = Field(math.radians(5), gt=0, description="rad")
+    flipper_ready_tolerance: float = Field(
+        math.radians(3), gt=0, description="rad: flippers at configuration 0 before moving"
+    )
+    prepare_timeout: float = Field(10.0, gt=0, description="s to reach configuration 0's flippers")
+    status_rate: float = Field(10.0, gt=0, description="Hz of follower/status while running")
+    plan_timeout: float = Field(
+        600.0, gt=0, description="s to wait for the planner (execute request)"
+    )
+
+
+class ServoDriverConfig(_Section):
+    robot: str | None = None
+    backend: Literal["sim", "dynamixel"] = "sim"
+    watchdog: float = Field(0.1, gt=0, description="s without a command: tracks stop")
+    state_rate: float = Field(100.0, ge=50, description="Hz of servo/state")
+    joint_state_timeout: float = Field(0.1, gt=0, description="s without sim joint state: error")
+
+
+class SimConfig(_Section):
+    robot: str | None = None
+    map: str = Field("step:angle=20", description="the world's terrain (any MAP form)")
+    start: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="x, y of O and yaw")
+    start_flippers: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    rate: float = Field(100.0, gt=0, description="Hz of the world step and sim/mocap")
+    mocap_noise_position: float = Field(0.0, ge=0, description="m, std dev per axis")
+    mocap_noise_angle: float = Field(0.0, ge=0, description="rad, std dev per axis")
+    mocap_latency: float = Field(0.0, ge=0, description="s")
+    track_slip: float = Field(0.0, ge=0, lt=1, description="fraction of track speed lost")
+    flipper_speed_max: float = Field(4.8, gt=0, description="rad/s the flipper motors turn at most")
+    track_time_constant: float = Field(0.02, ge=0, description="s, first-order track speed lag")
+    seed: int = 0
+
+
+class DeploymentConfig(_Section):
+    zenoh: ZenohSettings = ZenohSettings()
+    mapper: MapperConfig = MapperConfig()
+    planner: PlannerServiceConfig = PlannerServiceConfig()
+    tracker_bridge: TrackerBridgeConfig = TrackerBridgeConfig()
+    follower: FollowerConfig = FollowerConfig()
+    servo_driver: ServoDriverConfig = ServoDriverConfig()
+    sim: SimConfig = SimConfig()
+
+    @model_validator(mode="after")
+    def _same_robot_hint(self) -> DeploymentConfig:
+        return self
+
+
+def _problems(exc: ValidationError) -> str:
+    return "; ".join(
+        f"{'.'.join(str(x) for x in err['loc']) or '(file)'}: {err['msg']}" for err in exc.errors()
+    )
+
+
+def _set_dotted(data: dict[str, Any], path: list[str], value: Any) -> None:
+    d = data
+    for k in path[:-1]:
+        d = d.setdefault(k, {})
+        if not isinstance(d, dict):
+            raise DeploymentError(f"{'.'.join(path)}: {k} is not a section")
+    d[path[-1]] = value
+
+
+def _env_value(raw: str) -> Any:
+    """An environment value: JSON when it parses (numbers, lists, true), else the string."""
+    try:
+        return json.loads(raw)
+    except ValueError:
+        return raw
+
+
+def _merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in top.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def load_deployment(
+    path: str | Path | None = None,
+    *,
+    overrides: Mapping[str, Any] | None = None,
+    environ: Mapping[str, str] | None = None,
+) -> DeploymentConfig:
+    """Defaults < file < environment < ``overrides`` (dotted keys, e.g. ``"zenoh.prefix"``).
+
+    ``path`` None reads ``FLIPPER_CONFIG`` when set. Raises :class:`DeploymentError`.
+    """
+    env = os.environ if environ is None else environ
+    data: dict[str, Any] = {}
+    where = "defaults"
+    if path is None and env.get("FLIPPER_CONFIG"):
+        path = env["FLIPPER_CONFIG"]
+    if path is not None:
+        data = read_toml(Path(path), "deployment file", DeploymentError)
+        where = str(path)
+    env_data: dict[str, Any] = {}
+    for name, raw in env.items():
+        if not name.startswith("FLIPPER_") or "__" not in name:
+            continue
+        section, _, field = name[len("FLIPPER_") :].lower().partition("__")
+        _set_dotted(env_data, [section, *field.split("__")], _env_value(raw))
+    data = _merge(data, env_data)
+    over: dict[str, Any] = {}
+    for key, value in (overrides or {}).items():
+        if value is not None:
+            _set_dotted(over, key.split("."), value)
+    data = _merge(data, over)
+    try:
+        return DeploymentConfig.model_validate(data)
+    except ValidationError as exc:
+        raise DeploymentError(f"{where}: {_problems(exc)}") from None

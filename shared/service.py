@@ -1,0 +1,421 @@
+"""What every service process shares: its command line, its Zenoh session, its lifetime.
+
+- :func:`service_parser` gives the common options (``--config``, ``--prefix``, ``--connect``,
+  ``--listen``, ``--mode``, ``--log-level``); :func:`deployment_from_args` merges them over the
+  deployment file and the environment (``shared.deployment``).
+- :func:`zenoh_config` builds the session configuration: client mode behind the router by
+  default, multicast scouting off, the lease from the deployment.
+- :func:`run_service` opens the session (failing fast when the router is unreachable),
+  declares the liveliness token ``<prefix>/alive/<name>``, runs the service's body until
+  SIGINT/SIGTERM (or the body returns), and closes the session on every way out.
+- :class:`RateLimiter` / :func:`log_limited`: at most one log line per key per second, so a
+  flood of bad messages cannot flood the log.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from shared.deployment import SERVICE_NAMES, DeploymentConfig, DeploymentError, load_deployment
+from shared.keys import Keys
+
+__all__ = [
+    "RateLimiter",
+    "ServiceContext",
+    "deployment_from_args",
+    "log_limited",
+    "open_session",
+    "run_service",
+    "service_parser",
+    "setup_logging",
+    "zenoh_config",
+]
+
+LOG_FORMAT = "%(asctime)s.%(msecs)03d %(name)s %(levelname)s %(message)s"
+EXIT_OK, EXIT_CONFIG, EXIT_RUNTIME = 0, 2, 1
+
+
+class RateLimiter:
+    """``allow(key)`` is true at most once per ``period`` seconds per key (monotonic clock)."""
+
+    def __init__(self, period: float = 1.0, clock: Callable[[], float] = time.monotonic) -> None:
+        self.period = period
+        self._clock = clock
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def allow(self, key: str) -> tuple[bool, int]:
+        """(allowed, how many were suppressed for ``key`` since the last allowed one)."""
+        now = self._clock()
+        with self._lock:
+            last = self._last.get(key)
+            if last is not None and now - last < self.period:
+                self._suppressed[key] = self._suppressed.get(key, 0) + 1
+                return False, 0
+            self._last[key] = now
+            return True, self._suppressed.pop(key, 0)
+
+
+_LIMITER = RateLimiter()
+
+
+def log_limited(logger: logging.Logger, key: str, level: int, msg: str, *args: object) -> None:
+    """Log ``msg`` unless a line for ``key`` was logged less than a second ago."""
+    ok, suppressed = _LIMITER.allow(f"{logger.name}:{key}")
+    if ok:
+        if suppressed:
+            msg = msg + f" (and {suppressed} more like it in the last second)"
+        logger.log(level, msg, *args)
+
+
+def setup_logging(level: str = "INFO") -> None:
+    logging.basicConfig(level=level.upper(), format=LOG_FORMAT, datefmt="%H:%M:%S", force=True)
+
+
+def service_parser(name: str, description: str) -> argparse.ArgumentParser:
+    """An argument parser with the options every service has."""
+    p = argparse.ArgumentParser(prog=f"flipper-{name.replace('_', '-')}", description=description)
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="deployment TOML file (default: $FLIPPER_CONFIG, else built-in defaults)",
+    )
+    p.add_argument("--prefix", help="key prefix (default flipper), e.g. robots/alpha")
+    p.add_argument(
+        "--connect", action="append", metavar="ENDPOINT", help="zenoh endpoint to connect to"
+    )
+    p.add_argument("--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on")
+    p.add_argument("--mode", choices=("client", "peer", "router"), help="zenoh session mode")
+    p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
+    return p
+
+
+def deployment_from_args(
+    args: argparse.Namespace, overrides: dict[str, Any] | None = None
+) -> DeploymentConfig:
+    """The deployment of a service's command line: file < environment < options."""
+    over: dict[str, Any] = {
+        "zenoh.prefix": args.prefix,
+        "zenoh.connect": args.connect,
+        "zenoh.listen": args.listen,
+        "zenoh.mode": args.mode,
+    }
+    over.update(overrides or {})
+    return load_deployment(args.config, overrides=over)
+
+
+def zenoh_config(
+    cfg: DeploymentConfig,
+    *,
+    mode: str | None = None,
+    connect: Sequence[str] | None = None,
+    listen: Sequence[str] | None = None,
+) -> zenoh.Config:
+    """A zenoh configuration for a service (or, with ``mode="router"``, the router)."""
+    z = cfg.zenoh
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode or z.mode))
+    conf.insert_json5(
+        "connect/endpoints", json.dumps(list(z.connect if connect is None else connect))
+    )
+    conf.insert_json5("listen/endpoints", json.dumps(list(z.listen if listen is None else listen)))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(z.multicast_scouting))
+    conf.insert_json5("transport/link/tx/lease", json.dumps(z.lease_ms))
+    for key, value in z.extra.items():
+        conf.insert_json5(key.replace(".", "/"), json.dumps(value))
+    return conf
+
+
+def open_session(conf: zenoh.Config, what: str) -> zenoh.Session:
+    """Open a session; a ZError becomes a RuntimeError that says where it tried to connect."""
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise RuntimeError(f"{what}: cannot open the zenoh session: {exc}") from None
+
+
+@dataclass
+class ServiceContext:
+    """What a service body gets: its name, config, keys, session and the stop event."""
+
+    name: str
+    cfg: DeploymentConfig
+    keys: Keys
+    session: zenoh.Session
+    stop: threading.Event
+    log: logging.Logger
+
+
+def run_service(
+    name: str,
+    args: argparse.Namespace,
+    body: Callable[[ServiceContext], None],
+    *,
+    overrides: dict[str, Any] | None = None,
+    check: Callable[[DeploymentConfig], None] | None = None,
+) -> int:
+    """Run a service process: config, logging, session, liveliness token, signals, close.
+
+    ``check`` validates the configuration before the session opens (raise ValueError with a
+    clear message). ``body`` runs until it returns; SIGINT/SIGTERM set ``ctx.stop``, which
+    the body must watch. Returns the process exit code (2: bad configuration, 1: runtime
+    failure, 0: clean stop).
+    """
+    if name not in SERVICE_NAMES:
+        raise ValueError(f"unknown service {name!r}")
+    setup_logging(args.log_level)
+    log = logging.getLogger(f"flipper.{name}")
+    try:
+        cfg = deployment_from_args(args, overrides)
+        if check is not None:
+            check(cfg)
+    except (DeploymentError, ValueError, OSError) as exc:
+        log.error("bad configuration: %s", exc)
+        return EXIT_CONFIG
+    stop = threading.Event()
+
+    def _on_signal(signum: int, _frame: object) -> None:
+        log.info("received %s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, _on_signal)
+    signal.signal(signal.SIGTERM, _on_signal)
+    keys = Keys(cfg.zenoh.prefix)
+    if name == "router":
+        conf = zenoh_config(
+            cfg,
+            mode="router",
+            connect=cfg.zenoh.router_connect,
+            listen=cfg.zenoh.router_listen,
+        )
+    else:
+        conf = zenoh_config(cfg)
+    try:
+        session = open_session(conf, f"flipper-{name}")
+    except RuntimeError as exc:
+        log.error("%s", exc)
+        return EXIT_RUNTIME
+    code = EXIT_OK
+    try:
+        token = session.liveliness().declare_token(keys.alive(name))
+        log.info("up (prefix %s, zid %s)", keys.prefix, session.info.zid())
+        try:
+            body(ServiceContext(name, cfg, keys, session, stop, log))
+        finally:
+            token.undeclare()
+    except Exception:
+        log.exception("failed")
+        code = EXIT_RUNTIME
+    finally:
+        session.close()
+        log.info("stopped")
+    return code
+
+
+def main_of(
+    name: str,
+    description: str,
+    body: Callable[[ServiceContext], None],
+    add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+    overrides_of: Callable[[argparse.Namespace], dict[str, Any]] | None = None,
+    check: Callable[[DeploymentConfig], None] | None = None,
+) -> Callable[[Sequence[str] | None], int]:
+    """A console-script ``main(argv)`` for a service body."""
+
+    def main(argv: Sequence[str] | None = None) -> int:
+        p = service_parser(name, description)
+        if add_arguments is not None:
+            add_arguments(p)
+        args = p.parse_args(argv)
+        over = overrides_of(args) if overrides_of is not None else None
+        return run_service(name, args, body, overrides=over, check=check)
+
+    return main
+
+
+def exit_with(code: int) -> None:
+    sys.exit(code)
+
+
+def ensure_file(path: str | None, what: str) -> None:
+    if path is not None and not Path(path).is_file():
+        raise ValueError(f"{what} {path!r} is not a file")
+
+
+# ---------------------------------------------------------------------------------------------
+# handing samples and queries out of Zenoh's callback threads
+#
+# Zenoh callbacks must neither block nor call the Zenoh API (ZENOH.md). zenoh's RingChannel
+# has no timed receive, and the follower must wake 50 ms after the last pose, so the
+# latest-value streams use LatestValue: its callback only stores the payload with its
+# receive time and notifies a condition; the service's own thread waits with a timeout.
+
+
+@dataclass(frozen=True)
+class Received:
+    """A payload and when it arrived (this host's monotonic clock, s)."""
+
+    payload: bytes
+    t: float
+    count: int
+
+
+class LatestValue:
+    """A one-slot, latest-value holder fed by a Zenoh subscriber callback."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._latest: Received | None = None
+        self._count = 0
+
+    def callback(self, sample: zenoh.Sample) -> None:
+        data = sample.payload.to_bytes()
+        t = time.monotonic()
+        with self._cond:
+            self._count += 1
+            self._latest = Received(data, t, self._count)
+            self._cond.notify_all()
+
+    def latest(self) -> Received | None:
+        with self._cond:
+            return self._latest
+
+    def wait_newer(self, count: int, timeout: float) -> Received | None:
+        """The latest value if newer than ``count`` arrives within ``timeout`` s, else None."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self._latest is None or self._latest.count <= count:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(left)
+            return self._latest
+
+
+class SampleQueue:
+    """A bounded FIFO fed by a callback; when full the oldest is dropped (and counted)."""
+
+    def __init__(self, size: int = 64) -> None:
+        import collections
+
+        self._cond = threading.Condition()
+        self._items: collections.deque[Received] = collections.deque(maxlen=size)
+        self._count = 0
+        self.dropped = 0
+
+    def callback(self, sample: zenoh.Sample) -> None:
+        data = sample.payload.to_bytes()
+        with self._cond:
+            self._count += 1
+            if len(self._items) == self._items.maxlen:
+                self.dropped += 1
+            self._items.append(Received(data, time.monotonic(), self._count))
+            self._cond.notify_all()
+
+    def get(self, timeout: float) -> Received | None:
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while not self._items:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(left)
+            return self._items.popleft()
+
+
+class QueryServer:
+    """A queryable whose queries are answered by a pool of worker threads.
+
+    The callback only queues the query; ``handle(query)`` runs on a worker and must reply
+    (``query.reply`` or ``query.reply_err``). If it raises, the worker answers
+    ``reply_err`` with the ``internal`` error, so the querier never gets silence. When all
+    workers are busy and ``max_pending`` queries wait, a new query is answered at once with
+    ``busy_reply()``.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        handle: Callable[[zenoh.Query], None],
+        *,
+        workers: int,
+        log: logging.Logger,
+        internal_reply: Callable[[str], bytes],
+        busy_reply: Callable[[], bytes] | None = None,
+        max_pending: int = 16,
+    ) -> None:
+        import queue
+
+        self._q: queue.Queue[zenoh.Query | None] = queue.Queue()
+        self._handle = handle
+        self._log = log
+        self._internal = internal_reply
+        self._busy = busy_reply
+        self._max_pending = max_pending
+        self._threads = [
+            threading.Thread(target=self._work, name=f"{key}#{i}", daemon=True)
+            for i in range(workers)
+        ]
+        self._rejects: queue.Queue[zenoh.Query | None] = queue.Queue()
+        self._threads.append(threading.Thread(target=self._reject, name=f"{key}#busy", daemon=True))
+        for t in self._threads:
+            t.start()
+        self._queryable = session.declare_queryable(key, self._callback)
+
+    def _callback(self, query: zenoh.Query) -> None:
+        if self._busy is not None and self._q.qsize() >= self._max_pending:
+            self._rejects.put_nowait(query)
+        else:
+            self._q.put_nowait(query)
+
+    def _reject(self) -> None:
+        while True:
+            query = self._rejects.get()
+            if query is None:
+                return
+            assert self._busy is not None
+            self._reply_err(query, self._busy())
+
+    def _work(self) -> None:
+        while True:
+            query = self._q.get()
+            if query is None:
+                return
+            try:
+                with query:
+                    try:
+                        self._handle(query)
+                    except Exception as exc:
+                        self._log.exception("query on %s failed", query.key_expr)
+                        query.reply_err(self._internal(f"{type(exc).__name__}: {exc}"))
+            except Exception:
+                self._log.exception("could not answer a query")
+
+    def _reply_err(self, query: zenoh.Query, payload: bytes) -> None:
+        try:
+            with query:
+                query.reply_err(payload)
+        except Exception:
+            self._log.exception("could not answer a query")
+
+    def close(self) -> None:
+        self._queryable.undeclare()
+        for _ in self._threads:
+            self._q.put(None)
+        self._rejects.put(None)
+        for t in self._threads:
+            t.join(timeout=5)
