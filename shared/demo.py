@@ -240,7 +240,7 @@ class _ServiceLog:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from shared.service import setup_logging
 
-    setup_logging("DEBUG" if args.verbose else "INFO")
+    setup_logging("DEBUG" if getattr(args, "verbose_main", 0) else "INFO")
     out = Path(args.out)
     if args.replay is not None:
         from shared.replay_demo import run_replay_demo

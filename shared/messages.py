@@ -350,6 +350,7 @@ class FollowerStatus(Message):
     track_right: float = 0.0
     flippers: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     loop_rate: float = Field(0.0, ge=0, description="control steps per second, recent")
+    pose_rate: float = Field(0.0, ge=0, description="tracked poses received per second, recent")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -306,6 +306,16 @@ def test_follow_plan_from_doc() -> None:
         FollowPlan(plan.configurations[:, :9], plan.heading, plan.s, plan.start)
 
 
+def test_plan_whose_s_steps_back_advances_on_the_running_maximum() -> None:
+    # real plans (ramp:angle=10) have a configuration 3 mm behind its predecessor
+    s = np.array([0.0, 0.015, 0.030, 0.027, 0.045])
+    q = np.zeros((5, NQ))
+    q[:, OX] = s
+    q[:, OZ] = R
+    plan = follow_plan_from_doc(make_doc(q, s, 0.0, (0.0, 0.0)))
+    assert np.array_equal(plan.s, [0.0, 0.015, 0.030, 0.030, 0.045])
+
+
 def test_pose_sample_inverts_the_rigid_body() -> None:
     o = np.array([0.3, -0.2, 0.05])
     pos, quat = rigid_body_pose(o, 0.4, -0.3, 0.1, ROBOT)

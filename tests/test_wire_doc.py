@@ -33,8 +33,15 @@ def test_pose_round_trip_and_wire_names() -> None:
         (encode_map({"schema": "flipper.servo_command/1", "track_left": 0.1}), "track_right"),
         (
             encode_map(
-                {"schema": "flipper.servo_command/1", "track_left": float("nan"),
-                 "track_right": 0, "alpha_l": 0, "alpha_r": 0, "beta_l": 0, "beta_r": 0}
+                {
+                    "schema": "flipper.servo_command/1",
+                    "track_left": float("nan"),
+                    "track_right": 0,
+                    "alpha_l": 0,
+                    "alpha_r": 0,
+                    "beta_l": 0,
+                    "beta_r": 0,
+                }
             ),
             "finite",
         ),

@@ -220,7 +220,10 @@ def follow_plan_from_doc(doc: Mapping[str, Any]) -> FollowPlan:
     for anything else the follower cannot use (e.g. decreasing ``s``).
     """
     q = dicts_to_configurations(doc["configurations"])
-    s = [float(c["s"]) for c in doc["configurations"]]
+    # A plan's s (O along the heading) can step back a few mm where a configuration's pitch
+    # or roll moves O behind the previous one's; the follower advances on the running
+    # maximum, so such a configuration is the target until its predecessor's s is passed.
+    s = np.maximum.accumulate(np.array([float(c["s"]) for c in doc["configurations"]]))
     robot = robot_from_dict(dict(doc["robot"]), "robot") if "robot" in doc else None
     return FollowPlan(
         configurations=q,

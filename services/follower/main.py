@@ -110,6 +110,7 @@ class Follower:
         self._servo_cache: tuple[int, ServoSample | None] = (0, None)
         self.last_pose: PoseSample | None = None
         self.step_times: collections.deque[float] = collections.deque(maxlen=200)
+        self.pose_times: collections.deque[float] = collections.deque(maxlen=200)
 
     # --- inputs ---------------------------------------------------------------------------
     def servo_sample(self) -> ServoSample | None:
@@ -254,14 +255,19 @@ def _command_message(cmd: Command, measured: ServoSample | None) -> ServoCommand
     )
 
 
+def _rate(times: collections.deque[float]) -> float:
+    """Events per second over the recent ``times`` (0 when the last is over 0.5 s old)."""
+    if len(times) < 2:
+        return 0.0
+    span = times[-1] - times[0]
+    if span <= 0 or time.monotonic() - times[-1] > 0.5:
+        return 0.0
+    return (len(times) - 1) / span
+
+
 def _status(f: Follower, run: Run | None) -> FollowerStatus:
     pose = f.last_pose
-    rate = 0.0
-    if len(f.step_times) >= 2:
-        span = f.step_times[-1] - f.step_times[0]
-        if span > 0 and time.monotonic() - f.step_times[-1] < 0.5:
-            rate = (len(f.step_times) - 1) / span
-    common: dict[str, Any] = {"loop_rate": rate}
+    common: dict[str, Any] = {"loop_rate": _rate(f.step_times), "pose_rate": _rate(f.pose_times)}
     if pose is not None and pose.valid:
         common.update(
             position=tuple(float(v) for v in pose.origin),
@@ -366,6 +372,7 @@ def _body(ctx: ServiceContext) -> None:
                 except MessageError as exc:
                     log_limited(ctx.log, "pose", logging.WARNING, "tracker/pose ignored: %s", exc)
                     continue
+                f.pose_times.append(item.t)
                 if not m.valid:
                     log_limited(ctx.log, "invalid", logging.WARNING, "invalid pose ignored")
                     continue

@@ -1,0 +1,36 @@
+"""The main job's closed loop in the simulated world, end to end over Zenoh.
+
+``run_demo`` starts every service as its own process, plans through the planner service,
+hands the plan to the follower and records the streams; the summary it returns is what the
+report's summary.json holds.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from shared.demo import run_demo
+
+pytestmark = [pytest.mark.slow, pytest.mark.realtime, pytest.mark.xdist_group("realtime")]
+
+RATE = 100.0
+
+
+@pytest.mark.parametrize("scenario", ["step:angle=20", "ramp:angle=10"])
+def test_crosses_in_closed_loop(scenario: str, tmp_path: Path) -> None:
+    summary = run_demo(scenario, tmp_path, live=False)
+    assert summary["final_state"] == "done", summary["stop_reasons"]
+    assert summary["stop_reasons"] == []
+    # past the obstacle: its far side is at most 0.54 + 0.6 * (cos 20 + sin 20) < 1.31 m ahead
+    assert summary["final_s"] >= 1.45, summary["final_s"]
+    assert summary["max_lateral_error"] <= 0.03, summary["max_lateral_error"]
+    assert summary["final_position_error"] <= 0.03
+    # one servo command per pose: at the pose rate, 100 Hz +- 5 %
+    assert abs(summary["command_rate_hz"] - RATE) <= 0.05 * RATE, summary["command_rate_hz"]
+    assert abs(summary["pose_rate_hz"] - RATE) <= 0.05 * RATE, summary["pose_rate_hz"]
+    assert summary["success"], summary["checks"]
+    assert summary["services_died"] == []
+    for name in ("position", "orientation", "flippers", "tracks", "plan"):
+        assert (tmp_path / f"{name}.png").stat().st_size > 10_000, name
