@@ -247,6 +247,9 @@ class ServoCommand(Message):
     alpha_r: float
     beta_l: float
     beta_r: float
+    pose_source_stamp: float | None = Field(
+        None, description="source_stamp of the pose this command answers (tracing, latency)"
+    )
 
     def flippers(self) -> tuple[float, float, float, float]:
         return (self.alpha_l, self.alpha_r, self.beta_l, self.beta_r)

@@ -22,6 +22,7 @@ from services.sim.world import (
     exact_clearance,
     rest_pose,
 )
+from shared.contact import Grid, segment_gaps
 from shared.deployment import SimConfig
 from shared.elevation import ElevationMap
 from shared.inflation import inflate_map
@@ -337,6 +338,34 @@ def test_exact_clearance_bounds_dense_sampling(seed: int) -> None:
         dense = dense_clearance(emap, q, emap.resolution / 8)
         assert exact <= dense + 1e-12
         assert dense - exact < 0.004
+
+
+@pytest.mark.parametrize("seed", [8, 9])
+def test_exact_clearance_agrees_with_shared_segment_gaps(seed: int) -> None:
+    # along the skeleton's segments the world's exact clearance is shared.contact's exact
+    # segment minimum; only the belly's interior (sampled densely here) can be lower
+    rng = np.random.default_rng(seed)
+    emap, _, _ = _bump_map("skewed_block", rng)
+    grid = Grid(emap.heights, emap.resolution, emap.origin)
+    for _ in range(30):
+        q = np.zeros(NQ)
+        q[OX], q[OY] = rng.uniform(-0.03, 0.03, 2)
+        q[OZ] = rng.uniform(0.03, 0.09)
+        q[YAW], q[PITCH], q[ROLL] = rng.uniform(-0.3, 0.3, 3)
+        q[6:10] = rng.uniform(-1.0, 0.9, 4)
+        sk = skeleton(q, ROBOT)
+        a = np.stack([sk.l2, sk.r2, sk.l1, sk.r1, sk.l2, sk.r2, sk.l2, sk.l1])
+        b = np.stack([sk.l1, sk.r1, sk.l0, sk.r0, sk.l3, sk.r3, sk.r2, sk.r1])
+        gaps = segment_gaps(grid, a, b, 0.005)
+        assert not gaps.outside.any()
+        seg_min = float(gaps.min_gap.min())
+        exact = exact_clearance(emap, ROBOT, q)
+        p = body_points(q[None, :], ROBOT, emap.resolution / 8)[0]
+        dense = float(np.min(p[:, 2] - lookup(emap, p[:, 0], p[:, 1])))
+        assert exact <= seg_min + 1e-12
+        assert exact <= dense + 1e-12
+        if exact < seg_min - 1e-12:  # the belly binds: dense sampling finds nearly as low
+            assert dense - exact < 0.002
 
 
 # --------------------------------------------------------------------------------------------

@@ -50,13 +50,16 @@ def _status(col: Collector) -> FollowerStatus | None:
 def _start_run(st: Stack, status: Collector, goal_ahead: float = 1.0) -> str:
     pose = wait_for(lambda: _status(status) and _status(status).position, 5, "a pose in status")
     x, y = pose[0], pose[1]
-    reply = None
-    for reply in st.session.get(
-        st.keys.follower_execute,
-        payload=encode(ExecuteRequest(request=PlanRequest(start=(x, y), goal=(x + goal_ahead, y)))),
-        timeout=120.0,
-    ):
-        break
+    replies = list(
+        st.session.get(
+            st.keys.follower_execute,
+            payload=encode(
+                ExecuteRequest(request=PlanRequest(start=(x, y), goal=(x + goal_ahead, y)))
+            ),
+            timeout=120.0,
+        )
+    )
+    reply = replies[0] if replies else None
     assert reply is not None and reply.ok is not None, (
         decode(reply.err.payload.to_bytes(), ErrorReply) if reply is not None else "no reply"
     )

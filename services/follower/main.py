@@ -239,7 +239,9 @@ class Follower:
             return self.busy_locked()
 
 
-def _command_message(cmd: Command, measured: ServoSample | None) -> ServoCommand | None:
+def _command_message(
+    cmd: Command, measured: ServoSample | None, pose_stamp: float | None = None
+) -> ServoCommand | None:
     f = cmd.flippers
     if f is None:
         if measured is None:
@@ -252,6 +254,7 @@ def _command_message(cmd: Command, measured: ServoSample | None) -> ServoCommand
         alpha_r=float(f[1]),
         beta_l=float(f[2]),
         beta_r=float(f[3]),
+        pose_source_stamp=pose_stamp,
     )
 
 
@@ -322,8 +325,8 @@ def _body(ctx: ServiceContext) -> None:
     last_status = 0.0
     last_phase: str | None = None
 
-    def send(cmd: Command) -> None:
-        msg = _command_message(cmd, f.servo_sample())
+    def send(cmd: Command, pose_stamp: float | None = None) -> None:
+        msg = _command_message(cmd, f.servo_sample(), pose_stamp)
         if msg is not None:
             pub_cmd.put(encode(msg))
 
@@ -396,7 +399,7 @@ def _body(ctx: ServiceContext) -> None:
                     )
                     run.state = out.state
                     # done and stopped runs keep commanding: tracks 0, flippers held
-                    send(out.command)
+                    send(out.command, m.source_stamp)
                     f.step_times.append(item.t)
                     if out.event is not None and run.state.phase != was:
                         if run.state.phase == STOPPED:

@@ -149,6 +149,27 @@ def _body(ctx: ServiceContext) -> None:
                 )
                 t0 = time.monotonic() - k * dt
             now = time.monotonic()
+            # publish first, on the tick: what the mocap and the motors measured at the end
+            # of the last step, so the streams keep the clock's period whatever a step costs
+            sim_time = k * dt
+            position, quat = world.mocap()
+            mocap.observe(now, sim_time, position, quat, valid=not lost)
+            for pose in mocap.due(now):
+                pub_mocap.put(encode(pose))
+            js = world.joint_state()
+            tracks, fl = js.track_speeds, js.flippers
+            pub_joints.put(
+                encode(
+                    SimJointsState(
+                        track_left=float(tracks[0]),
+                        track_right=float(tracks[1]),
+                        alpha_l=float(fl[0]),
+                        alpha_r=float(fl[1]),
+                        beta_l=float(fl[2]),
+                        beta_r=float(fl[3]),
+                    )
+                )
+            )
             item = commands.latest()
             if item is not None and item.count != seen:
                 seen = item.count
@@ -171,25 +192,6 @@ def _body(ctx: ServiceContext) -> None:
                 except WorldError as exc:
                     lost = True
                     ctx.log.error("the robot left the world: %s (tracking lost from now on)", exc)
-            sim_time = k * dt
-            position, quat = world.mocap()
-            mocap.observe(now, sim_time, position, quat, valid=not lost)
-            for pose in mocap.due(now):
-                pub_mocap.put(encode(pose))
-            js = world.joint_state()
-            tracks, fl = js.track_speeds, js.flippers
-            pub_joints.put(
-                encode(
-                    SimJointsState(
-                        track_left=float(tracks[0]),
-                        track_right=float(tracks[1]),
-                        alpha_l=float(fl[0]),
-                        alpha_r=float(fl[1]),
-                        beta_l=float(fl[2]),
-                        beta_r=float(fl[3]),
-                    )
-                )
-            )
     finally:
         sub.undeclare()
 

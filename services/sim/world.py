@@ -70,7 +70,6 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from shared.contact import Grid, ground_intervals
 from shared.elevation import ElevationMap
 from shared.kinematics import NQ, OX, OY, OZ, PITCH, ROLL, YAW, rotation
 from shared.pose import rigid_body_pose, wrap_angle
@@ -249,7 +248,6 @@ class WorldGrid:
     d_pad: FloatArray
     flat: FloatArray
     vertex_max: FloatArray
-    cells: Grid
 
     @classmethod
     def from_map(cls, inflated: ElevationMap) -> WorldGrid:
@@ -267,7 +265,6 @@ class WorldGrid:
             d_pad=pad,
             flat=pad.ravel(),
             vertex_max=vmax,
-            cells=Grid(d, float(inflated.resolution), inflated.origin),
         )
 
     def extent(self) -> tuple[float, float, float, float]:
@@ -894,34 +891,6 @@ def _exact(
     if v_need.size:
         z = max(z, float(v_need.max()))
     return _Exact(z, seg_need, seg_row, seg_col, seg_t, v_need, vi, vj)
-
-
-def _exact_reference(
-    grid: WorldGrid, body: _Body, x: float, y: float, yaw: float, pitch: float, roll: float
-) -> float:
-    """O's lowest height by the exact cell traversal of ``shared.contact`` (for checks)."""
-    rot = _rot1(yaw, pitch, roll)
-    o = np.array([x, y, 0.0])
-    a = body.seg_a @ rot.T + o
-    b = body.seg_b @ rot.T + o
-    n = a.shape[0]
-    hv = b[:, :2] - a[:, :2]
-    length = np.hypot(hv[:, 0], hv[:, 1])
-    flat = length < 1e-12
-    safe = np.where(flat, 1.0, length)
-    d = np.where(flat[:, None], np.array([1.0, 0.0]), hv / safe[:, None])
-    t_in, t_out, row, col, valid = ground_intervals(grid.cells, a[:, :2], d, np.zeros(n), length)
-    valid[:, 0] |= flat
-    rows, cols = grid.shape
-    dv = grid.d_pad[np.clip(row + 1, 0, rows + 1), np.clip(col + 1, 0, cols + 1)]
-    dv = np.where(valid, dv, -np.inf)
-    slope = np.where(flat, 0.0, (b[:, 2] - a[:, 2]) / safe)[:, None]
-    lo = np.minimum(a[:, 2], b[:, 2])[:, None]
-    z_in = np.where(flat[:, None], lo, a[:, 2:3] + slope * t_in)
-    z_out = np.where(flat[:, None], lo, a[:, 2:3] + slope * t_out)
-    z = float((dv - np.minimum(z_in, z_out)).max())
-    v_need, _, _ = _belly(grid, body, rot, x, y, z)
-    return max(z, float(v_need.max())) if v_need.size else z
 
 
 def _belly(

@@ -1,0 +1,153 @@
+"""The distributed system's timing, measured on this machine (prints figures; not a test).
+
+Starts every service (all-in-one simulation, flat map) on a free port, then:
+
+1. follows a 1 m plan and records, in this (observer) process, every ``tracker/pose`` and
+   ``servo/command`` with its receive time: the command period (p50/p99; target: p99 within
+   1 ms of 10 ms) and the pose-to-command latency (a command carries the ``source_stamp`` of
+   the pose it answers; latency = its receive time minus that pose's receive time, both here;
+   target p99 <= 2 ms);
+2. sends ``--queries`` plan queries for a short flat plan: round trip minus the planner's own
+   ``planning_time`` (target <= 5 ms);
+3. the safety deadlines: ``follower/stop`` to a zero track command at the motors, and the
+   tracker bridge killed to a zero command (target 100 ms), measured as the tests do.
+
+Usage: python benchmarks/bench_system.py [--queries 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from shared.codec import decode, encode  # noqa: E402
+from shared.messages import (  # noqa: E402
+    ErrorReply,
+    ExecuteReply,
+    ExecuteRequest,
+    FollowerStatus,
+    PlanReply,
+    PlanRequest,
+    Pose,
+    ServoCommand,
+    StopRequest,
+)
+from tests.system_harness import Collector, stack, wait_for  # noqa: E402
+from tests.test_system_faults import _first_zero_after  # noqa: E402
+
+SECTIONS = {"mapper": {"map": "flat"}, "sim": {"map": "flat"}}
+
+
+def pct(a: np.ndarray, q: float) -> float:
+    return float(np.percentile(a, q))
+
+
+def _status(col: Collector) -> FollowerStatus | None:
+    items = col.snapshot()
+    return decode(items[-1][1], FollowerStatus) if items else None
+
+
+def _execute(st, status: Collector, length: float) -> str:  # type: ignore[no-untyped-def]
+    s = wait_for(lambda: _status(status) and _status(status).position, 5, "a pose")
+    x, y = s[0], s[1]
+    req = ExecuteRequest(request=PlanRequest(start=(x, y), goal=(x + length, y)))
+    replies = list(st.session.get(st.keys.follower_execute, payload=encode(req), timeout=120))
+    if not replies or replies[0].ok is None:
+        raise SystemExit(f"execute failed: {replies and decode(replies[0].err.payload.to_bytes(), ErrorReply)}")
+    run_id = decode(replies[0].ok.payload.to_bytes(), ExecuteReply).run_id
+
+    def following() -> bool:
+        s = _status(status)
+        return bool(s and s.run_id == run_id and s.state == "following")
+
+    wait_for(following, 60, "following")
+    return run_id
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--queries", type=int, default=20)
+    ap.add_argument("--length", type=float, default=1.0, help="m of plan to follow")
+    args = ap.parse_args()
+    with stack(sections=SECTIONS) as st:
+        k = st.keys
+        status = Collector(st.session, k.follower_status)
+        poses = Collector(st.session, k.tracker_pose)
+        commands = Collector(st.session, k.servo_command)
+        joints = Collector(st.session, k.sim_joints_command)
+        run_id = _execute(st, status, args.length)
+        t_follow = time.monotonic()
+
+        def done() -> bool:
+            s = _status(status)
+            return bool(s and s.run_id == run_id and s.state in ("done", "stopped"))
+
+        wait_for(done, 600, "the run's end", period=0.1)
+        t_end = time.monotonic()
+        final = _status(status)
+        pose_t = {decode(d, Pose).source_stamp: t for t, d in poses.snapshot()}
+        cmds = [(t, decode(d, ServoCommand)) for t, d in commands.snapshot()]
+        cmds = [(t, c) for t, c in cmds if t_follow <= t <= t_end]
+        ct = np.array([t for t, _ in cmds])
+        period_ms = 1e3 * np.diff(ct)
+        lat = np.array(
+            [
+                1e3 * (t - pose_t[c.pose_source_stamp])
+                for t, c in cmds
+                if c.pose_source_stamp in pose_t
+            ]
+        )
+        # plan query overhead
+        overhead = []
+        for _ in range(args.queries):
+            t0 = time.perf_counter()
+            replies = list(
+                st.session.get(
+                    k.plan, payload=encode(PlanRequest(start=(0.0, 0.0), goal=(0.2, 0.0))),
+                    timeout=60,
+                )
+            )
+            rt = time.perf_counter() - t0
+            plan = decode(replies[0].ok.payload.to_bytes(), PlanReply)
+            overhead.append(1e3 * (rt - plan.planning_time))
+        ov = np.array(overhead)
+        # safety deadlines
+        _execute(st, status, 0.5)
+        t_stop = time.monotonic()
+        st.session.put(k.follower_stop, encode(StopRequest(reason="bench")))
+        stop_ms = 1e3 * _first_zero_after(joints, t_stop)
+        wait_for(lambda: _status(status).state == "stopped", 2, "stopped")
+        _execute(st, status, 0.5)
+        st.child("tracker_bridge").send_signal(signal.SIGKILL)
+        wait_for(lambda: st.child("tracker_bridge").poll() is not None, 5, "bridge gone")
+        t_last = poses.snapshot()[-1][0]
+        stale_ms = 1e3 * _first_zero_after(joints, t_last)
+        for c in (status, poses, commands, joints):
+            c.close()
+
+    print(f"run: {final.state if final else '?'} ({final.reason if final else ''}) after {t_end - t_follow:.1f} s following, "
+          f"{ct.size} commands")
+    print(f"command period      p50 {pct(period_ms, 50):6.2f} ms  p99 {pct(period_ms, 99):6.2f} ms"
+          f"  max {period_ms.max():6.2f} ms   target: p99 within 1 ms of 10 ms "
+          f"-> {'met' if abs(pct(period_ms, 99) - 10) <= 1 else 'MISSED'}")
+    print(f"pose-to-command     p50 {pct(lat, 50):6.2f} ms  p99 {pct(lat, 99):6.2f} ms"
+          f"  max {lat.max():6.2f} ms   target: p99 <= 2 ms "
+          f"-> {'met' if pct(lat, 99) <= 2 else 'MISSED'}  ({lat.size} matched)")
+    print(f"plan query overhead p50 {pct(ov, 50):6.2f} ms  p99 {pct(ov, 99):6.2f} ms"
+          f"  ({ov.size} queries)   target: <= 5 ms -> {'met' if pct(ov, 50) <= 5 else 'MISSED'}")
+    print(f"follower/stop -> zero track command at the motors: {stop_ms:6.1f} ms"
+          f"   target 100 ms -> {'met' if stop_ms <= 100 else 'MISSED'}")
+    print(f"last pose (bridge killed) -> zero track command:   {stale_ms:6.1f} ms"
+          f"   target 100 ms -> {'met' if stale_ms <= 100 else 'MISSED'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
