@@ -60,7 +60,9 @@ def _execute(st, status: Collector, length: float) -> str:  # type: ignore[no-un
     req = ExecuteRequest(request=PlanRequest(start=(x, y), goal=(x + length, y)))
     replies = list(st.session.get(st.keys.follower_execute, payload=encode(req), timeout=120))
     if not replies or replies[0].ok is None:
-        raise SystemExit(f"execute failed: {replies and decode(replies[0].err.payload.to_bytes(), ErrorReply)}")
+        raise SystemExit(
+            f"execute failed: {replies and decode(replies[0].err.payload.to_bytes(), ErrorReply)}"
+        )
     run_id = decode(replies[0].ok.payload.to_bytes(), ExecuteReply).run_id
 
     def following() -> bool:
@@ -110,7 +112,8 @@ def main() -> int:
             t0 = time.perf_counter()
             replies = list(
                 st.session.get(
-                    k.plan, payload=encode(PlanRequest(start=(0.0, 0.0), goal=(0.2, 0.0))),
+                    k.plan,
+                    payload=encode(PlanRequest(start=(0.0, 0.0), goal=(0.2, 0.0))),
                     timeout=60,
                 )
             )
@@ -132,20 +135,32 @@ def main() -> int:
         for c in (status, poses, commands, joints):
             c.close()
 
-    print(f"run: {final.state if final else '?'} ({final.reason if final else ''}) after {t_end - t_follow:.1f} s following, "
-          f"{ct.size} commands")
-    print(f"command period      p50 {pct(period_ms, 50):6.2f} ms  p99 {pct(period_ms, 99):6.2f} ms"
-          f"  max {period_ms.max():6.2f} ms   target: p99 within 1 ms of 10 ms "
-          f"-> {'met' if abs(pct(period_ms, 99) - 10) <= 1 else 'MISSED'}")
-    print(f"pose-to-command     p50 {pct(lat, 50):6.2f} ms  p99 {pct(lat, 99):6.2f} ms"
-          f"  max {lat.max():6.2f} ms   target: p99 <= 2 ms "
-          f"-> {'met' if pct(lat, 99) <= 2 else 'MISSED'}  ({lat.size} matched)")
-    print(f"plan query overhead p50 {pct(ov, 50):6.2f} ms  p99 {pct(ov, 99):6.2f} ms"
-          f"  ({ov.size} queries)   target: <= 5 ms -> {'met' if pct(ov, 50) <= 5 else 'MISSED'}")
-    print(f"follower/stop -> zero track command at the motors: {stop_ms:6.1f} ms"
-          f"   target 100 ms -> {'met' if stop_ms <= 100 else 'MISSED'}")
-    print(f"last pose (bridge killed) -> zero track command:   {stale_ms:6.1f} ms"
-          f"   target 100 ms -> {'met' if stale_ms <= 100 else 'MISSED'}")
+    print(
+        f"run: {final.state if final else '?'} ({final.reason if final else ''}) after {t_end - t_follow:.1f} s following, "
+        f"{ct.size} commands"
+    )
+    print(
+        f"command period      p50 {pct(period_ms, 50):6.2f} ms  p99 {pct(period_ms, 99):6.2f} ms"
+        f"  max {period_ms.max():6.2f} ms   target: p99 within 1 ms of 10 ms "
+        f"-> {'met' if abs(pct(period_ms, 99) - 10) <= 1 else 'MISSED'}"
+    )
+    print(
+        f"pose-to-command     p50 {pct(lat, 50):6.2f} ms  p99 {pct(lat, 99):6.2f} ms"
+        f"  max {lat.max():6.2f} ms   target: p99 <= 2 ms "
+        f"-> {'met' if pct(lat, 99) <= 2 else 'MISSED'}  ({lat.size} matched)"
+    )
+    print(
+        f"plan query overhead p50 {pct(ov, 50):6.2f} ms  p99 {pct(ov, 99):6.2f} ms"
+        f"  ({ov.size} queries)   target: <= 5 ms -> {'met' if pct(ov, 50) <= 5 else 'MISSED'}"
+    )
+    print(
+        f"follower/stop -> zero track command at the motors: {stop_ms:6.1f} ms"
+        f"   target 100 ms -> {'met' if stop_ms <= 100 else 'MISSED'}"
+    )
+    print(
+        f"last pose (bridge killed) -> zero track command:   {stale_ms:6.1f} ms"
+        f"   target 100 ms -> {'met' if stale_ms <= 100 else 'MISSED'}"
+    )
     return 0
 
 
