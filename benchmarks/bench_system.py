@@ -136,7 +136,8 @@ def main() -> int:
             c.close()
 
     print(
-        f"run: {final.state if final else '?'} ({final.reason if final else ''}) after {t_end - t_follow:.1f} s following, "
+        f"run: {final.state if final else '?'} ({final.reason if final else ''}) after "
+        f"{t_end - t_follow:.1f} s following, "
         f"{ct.size} commands"
     )
     print(

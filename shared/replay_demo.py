@@ -73,13 +73,15 @@ def run_replay_demo(bag: Path, out: Path, *, duration: float | None = None) -> d
     pos = np.array([p.position for _, p in valid])
     quat = np.array([p.orientation for _, p in valid])
     origin, yaw, pitch, roll = base_from_rigid_body(pos, quat, robot)
-    t = np.array([x[0] for x in poses])
+    times = np.array([x[0] for x in poses])
     summary = {
         "bag": str(bag),
         "poses": len(poses),
         "valid_poses": len(valid),
         "recorded_rate_hz": recorded.mean_rate,
-        "received_rate_hz": float((len(t) - 1) / (t[-1] - t[0])) if len(t) > 1 else None,
+        "received_rate_hz": (
+            float((len(times) - 1) / (times[-1] - times[0])) if len(times) > 1 else None
+        ),
         "follower_pose_rate_hz": rates[-1] if rates else None,
         "final_position": [float(v) for v in origin[-1]],
         "max_abs_lateral": float(np.max(np.abs(origin[:, 1]))),

@@ -144,7 +144,7 @@ def test_flipper_up_stops_everything_when_one_dies(tmp_path: Path) -> None:
             proc.kill()
             raise AssertionError("".join(lines))
         pids = subprocess.run(
-            ["pgrep", "-f", f"flipper-(router|mapper|planner)"], capture_output=True, text=True
+            ["pgrep", "-f", "flipper-(router|mapper|planner)"], capture_output=True, text=True
         ).stdout.split()
         if how == "child dies":
             out = subprocess.run(["pgrep", "-f", "flipper-mapper"], capture_output=True, text=True)
