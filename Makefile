@@ -8,10 +8,11 @@ DEMO := out/demo
 LINT_PATHS := shared services tests benchmarks
 TYPE_PATHS := shared services
 
-.PHONY: help bootstrap demo test lint format bench clean
+.PHONY: help bootstrap demo plan test lint format bench clean
 
 help:
-	@echo "make demo       plan over step:angle=20 and write $(DEMO)/plan.json and $(DEMO)/plan.png"
+	@echo "make demo       the main job: the whole system in simulation, a run report in $(DEMO)/"
+	@echo "make plan       the planner alone: out/plan/plan.json and plan.png for step:angle=20"
 	@echo "make test       ruff, mypy and the test suite"
 	@echo "make lint       ruff check, ruff format --check and mypy"
 	@echo "make format     ruff format"
@@ -23,10 +24,12 @@ bootstrap:
 	@scripts/bootstrap.sh
 
 demo: bootstrap
-	@mkdir -p $(DEMO)
+	$(BIN)/flipper demo --scenario step:angle=20 --out $(DEMO)
+
+plan: bootstrap
+	@mkdir -p out/plan
 	$(BIN)/flipper plan step:angle=20 --start 0 0 --goal 1.5 0 \
-		--out $(DEMO)/plan.json --figure $(DEMO)/plan.png
-	@echo "demo: plan $(DEMO)/plan.json, figure $(DEMO)/plan.png"
+		--out out/plan/plan.json --figure out/plan/plan.png
 
 test: bootstrap
 	$(BIN)/ruff check $(LINT_PATHS) && $(BIN)/mypy $(TYPE_PATHS) && $(BIN)/pytest -q -n 2 --dist loadgroup

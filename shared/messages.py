@@ -105,6 +105,15 @@ def _finite_list(v: list[float], n: int, what: str) -> list[float]:
 # maps
 
 
+def _check_heights(heights: bytes, shape: tuple[int, int]) -> None:
+    """ValueError unless ``heights`` holds float32 values for a positive ``shape``."""
+    rows, cols = shape
+    if rows < 1 or cols < 1:
+        raise ValueError(f"shape {shape} must be positive")
+    if len(heights) != 4 * rows * cols:
+        raise ValueError(f"heights has {len(heights)} bytes, shape {shape} needs {4 * rows * cols}")
+
+
 class MapMessage(Message):
     """``map/elevation``: the whole elevation map (rows = y, cols = x)."""
 
@@ -121,13 +130,7 @@ class MapMessage(Message):
 
     @model_validator(mode="after")
     def _sizes(self) -> MapMessage:
-        rows, cols = self.shape
-        if rows < 1 or cols < 1:
-            raise ValueError(f"shape {self.shape} must be positive")
-        if len(self.heights) != 4 * rows * cols:
-            raise ValueError(
-                f"heights has {len(self.heights)} bytes, shape {self.shape} needs {4 * rows * cols}"
-            )
+        _check_heights(self.heights, self.shape)
         return self
 
     def array(self) -> NDArray[np.float64]:
@@ -152,13 +155,7 @@ class MapPatch(Message):
 
     @model_validator(mode="after")
     def _sizes(self) -> MapPatch:
-        rows, cols = self.shape
-        if rows < 1 or cols < 1:
-            raise ValueError(f"shape {self.shape} must be positive")
-        if len(self.heights) != 4 * rows * cols:
-            raise ValueError(
-                f"heights has {len(self.heights)} bytes, shape {self.shape} needs {4 * rows * cols}"
-            )
+        _check_heights(self.heights, self.shape)
         return self
 
     def array(self) -> NDArray[np.float64]:

@@ -6,7 +6,8 @@
 - :func:`zenoh_config` builds the session configuration: client mode behind the router by
   default, multicast scouting off, the lease from the deployment.
 - :func:`run_service` opens the session (failing fast when the router is unreachable),
-  declares the liveliness token ``<prefix>/alive/<name>``, runs the service's body until
+  runs the service's body, which declares the liveliness token ``<prefix>/alive/<name>``
+  (``ctx.ready()``) once it can serve, until
   SIGINT/SIGTERM (or the body returns), and closes the session on every way out.
 - :class:`RateLimiter` / :func:`log_limited`: at most one log line per key per second, so a
   flood of bad messages cannot flood the log.
@@ -157,6 +158,17 @@ class ServiceContext:
     session: zenoh.Session
     stop: threading.Event
     log: logging.Logger
+    token: Any = None
+
+    def ready(self) -> None:
+        """Declare the liveliness token ``<prefix>/alive/<name>``: the service is serving.
+
+        Called by the body once its subscribers, queryables and state are set up, so that a
+        launcher (or a test) that waits on the token finds the service able to answer.
+        """
+        if self.token is None:
+            self.token = self.session.liveliness().declare_token(self.keys.alive(self.name))
+            self.log.info("ready")
 
 
 def run_service(
@@ -210,12 +222,13 @@ def run_service(
         return EXIT_RUNTIME
     code = EXIT_OK
     try:
-        token = session.liveliness().declare_token(keys.alive(name))
         log.info("up (prefix %s, zid %s)", keys.prefix, session.info.zid())
+        ctx = ServiceContext(name, cfg, keys, session, stop, log)
         try:
-            body(ServiceContext(name, cfg, keys, session, stop, log))
+            body(ctx)
         finally:
-            token.undeclare()
+            if ctx.token is not None:
+                ctx.token.undeclare()
     except Exception:
         log.exception("failed")
         code = EXIT_RUNTIME

@@ -73,30 +73,38 @@ def _start_run(st: Stack, status: Collector, goal_ahead: float = 1.0) -> str:
     return run_id
 
 
-def _first_zero_after(col: Collector, t_event: float) -> float:
-    """Time (s after t_event) of the first joint command with both tracks at zero."""
+def _first_after(col: Collector, t_event: float, kind, stopped, what: str) -> float:  # type: ignore[no-untyped-def]
+    """Time (s after ``t_event``) of the first ``kind`` message on ``col`` that is ``stopped``."""
 
     def find() -> float | None:
         for t, data in col.snapshot():
-            if t >= t_event:
-                m = decode(data, SimJointsCommand)
-                if m.track_left == 0.0 and m.track_right == 0.0:
-                    return t - t_event
+            if t >= t_event and stopped(decode(data, kind)):
+                return t - t_event
         return None
 
-    return float(wait_for(find, 5.0, "a zero track command to the motors"))
+    return float(wait_for(find, 5.0, what))
+
+
+def _first_zero_after(col: Collector, t_event: float) -> float:
+    """Time (s after t_event) of the first joint command with both tracks at zero."""
+    return _first_after(
+        col,
+        t_event,
+        SimJointsCommand,
+        lambda m: m.track_left == 0.0 and m.track_right == 0.0,
+        "a zero track command to the motors",
+    )
 
 
 def _measured_stop_after(col: Collector, t_event: float, eps: float = 0.005) -> float:
-    def find() -> float | None:
-        for t, data in col.snapshot():
-            if t >= t_event:
-                m = decode(data, ServoState)
-                if abs(m.track_left) < eps and abs(m.track_right) < eps:
-                    return t - t_event
-        return None
-
-    return float(wait_for(find, 5.0, "measured track speeds near zero"))
+    """Time (s after t_event) of the first servo state with both tracks below ``eps`` m/s."""
+    return _first_after(
+        col,
+        t_event,
+        ServoState,
+        lambda m: abs(m.track_left) < eps and abs(m.track_right) < eps,
+        "measured track speeds near zero",
+    )
 
 
 GARBAGE = [

@@ -143,19 +143,11 @@ def test_flipper_up_stops_everything_when_one_dies(tmp_path: Path) -> None:
         else:
             proc.kill()
             raise AssertionError("".join(lines))
-        pids = subprocess.run(
-            ["pgrep", "-f", "flipper-(router|mapper|planner)"], capture_output=True, text=True
-        ).stdout.split()
+        pids = [str(p) for p in _children(proc.pid)]
+        assert len(pids) == 3, pids
         if how == "child dies":
-            out = subprocess.run(["pgrep", "-f", "flipper-mapper"], capture_output=True, text=True)
-            mine = [int(x) for x in out.stdout.split()]
-            # the mapper started by this flipper up: a child of its process group leader
-            for pid in mine:
-                try:
-                    ppid = int(Path(f"/proc/{pid}/stat").read_text().split()[3])
-                except (FileNotFoundError, IndexError):
-                    continue
-                if ppid == proc.pid:
+            for pid in _children(proc.pid):
+                if "flipper-mapper" in Path(f"/proc/{pid}/cmdline").read_text():
                     os.kill(pid, signal.SIGKILL)
             code = proc.wait(30)
             assert code == 1
@@ -169,6 +161,19 @@ def test_flipper_up_stops_everything_when_one_dies(tmp_path: Path) -> None:
         if how == "child dies":
             assert "mapper exited" in rest, rest
         assert "router" in rest
+
+
+def _children(ppid: int) -> list[int]:
+    """Pids of the direct children of ``ppid`` (from /proc)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == ppid:
+                    out.append(int(d.name))
+            except (FileNotFoundError, IndexError, ValueError, ProcessLookupError):
+                continue
+    return out
 
 
 def _zombie(pid: str) -> bool:

@@ -338,6 +338,7 @@ def _body(ctx: ServiceContext) -> None:
 
     try:
         publish_status(None)
+        ctx.ready()
         while not ctx.stop.is_set():
             run = f.run
             active = run is not None and run.state.phase in ACTIVE_PHASES

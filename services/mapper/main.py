@@ -148,6 +148,7 @@ def _body(ctx: ServiceContext) -> None:
     patches = SampleQueue(64)
     sub = ctx.session.declare_subscriber(k.map_patch, patches.callback)
     publish()
+    ctx.ready()
     try:
         while not ctx.stop.is_set():
             item = patches.get(timeout=0.1)

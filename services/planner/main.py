@@ -211,6 +211,7 @@ def _body(ctx: ServiceContext) -> None:
             ctx.log.info("map %s/%d (%s)", live.epoch, live.seq, live.inflated.source)
         else:
             ctx.log.warning("no map within %g s; answering no_map until one arrives", pc.map_wait)
+        ctx.ready()
         seen = 0
         while not ctx.stop.is_set():
             item = maps.wait_newer(seen, timeout=0.2)

@@ -21,6 +21,7 @@ def _body(ctx: ServiceContext) -> None:
         if ctx.cfg.zenoh.router_connect
         else "",
     )
+    ctx.ready()
     ctx.stop.wait()
 
 

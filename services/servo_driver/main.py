@@ -79,6 +79,7 @@ def _body(ctx: ServiceContext) -> None:
     next_tick = time.monotonic()
     seen = 0
     fired = False
+    ctx.ready()
     try:
         while not ctx.stop.is_set():
             item = commands.wait_newer(seen, timeout=max(0.0, next_tick - time.monotonic()))

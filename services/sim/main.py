@@ -1,15 +1,18 @@
 """``flipper-sim``: the simulated world (quasi-static), standing in for the robot and the mocap.
 
-Every ``1 / rate`` s (100 Hz) on its own clock it:
+Two threads:
 
-- takes the latest ``sim/joints/command`` (track speeds, flipper angles) from the servo
-  driver's ``sim`` backend (none yet, or none for ``command_timeout``: the motors get zero
-  track speed and hold their flippers, as unpowered tracks would not drive);
-- steps the world (``services.sim.world.QuasiStaticWorld``): track speeds into motion over the
-  terrain, the flippers toward their commands at the motors' speed, and the robot's own
-  quasi-static rest pose for those flipper angles (never the planner's configuration);
-- publishes ``sim/joints/state`` (what the motors measure) and ``sim/mocap`` (the rigid body's
-  pose, with optional noise and latency; ``source_stamp`` is the world's time).
+- the clock, every ``1 / rate`` s (100 Hz): publishes ``sim/mocap`` (the rigid body's pose,
+  with optional noise and latency; ``source_stamp`` is the world's time) and
+  ``sim/joints/state`` (what the motors measure) from the world's latest state, so both
+  streams keep the clock's period whatever a world step costs;
+- the world, stepped as often (by the real time elapsed, at most ``MAX_STEP`` at once): takes
+  the latest ``sim/joints/command`` from the servo driver's ``sim`` backend (none, or none for
+  ``COMMAND_TIMEOUT``: zero track speed, flippers held), integrates the track speeds into
+  motion over the terrain, moves the flippers at the motors' speed, and solves the robot's own
+  quasi-static rest pose for those flipper angles (``services.sim.world``; never the planner's
+  configuration). A step that takes long (the robot tipping over an edge) delays the world,
+  not the streams, and is logged.
 
 When the robot leaves the map, the world stops moving and the mocap reports ``valid: false``
 (tracking lost), which the rest of the system must treat as a fault.
@@ -21,10 +24,12 @@ import argparse
 import collections
 import logging
 import math
+import threading
 import time
 from typing import Any
 
 import numpy as np
+import zenoh
 
 from services.sim.world import QuasiStaticWorld, WorldError
 from shared.codec import MessageError, decode, encode
@@ -40,6 +45,7 @@ from shared.service import LatestValue, ServiceContext, log_limited, main_of
 log = logging.getLogger("flipper.sim")
 
 COMMAND_TIMEOUT = 0.2  # s: motor commands older than this no longer drive the tracks
+MAX_STEP = 0.05  # s: the most world time one step integrates (a slower step lags real time)
 
 
 def _rotvec_matrix(v: np.ndarray) -> np.ndarray:
@@ -121,79 +127,146 @@ def _body(ctx: ServiceContext) -> None:
     pub_mocap = ctx.session.declare_publisher(ctx.keys.sim_mocap, express=True)
     pub_joints = ctx.session.declare_publisher(ctx.keys.sim_joints_state, express=True)
     mocap = Mocap(sc.mocap_noise_position, sc.mocap_noise_angle, sc.mocap_latency, sc.seed)
-    dt = 1.0 / sc.rate
+    state = _Shared(world)
+    clock = threading.Thread(
+        target=_publish_on_ticks,
+        args=(ctx, state, mocap, pub_mocap, pub_joints, 1.0 / sc.rate),
+        name="sim-clock",
+        daemon=True,
+    )
+    clock.start()
+    ctx.ready()
+    try:
+        _step_world(ctx, state, world, commands, 1.0 / sc.rate)
+    finally:
+        ctx.stop.set()
+        clock.join(timeout=2.0)
+        sub.undeclare()
+
+
+class _Shared:
+    """What the clock thread publishes: the world's latest measured state (lock-protected)."""
+
+    def __init__(self, world: QuasiStaticWorld) -> None:
+        self.lock = threading.Lock()
+        self.lost = False
+        self.sim_time = 0.0
+        self._snap(world)
+
+    def _snap(self, world: QuasiStaticWorld) -> None:
+        self.position, self.quat = world.mocap()
+        js = world.joint_state()
+        self.tracks, self.flippers = js.track_speeds, js.flippers
+
+    def update(self, world: QuasiStaticWorld, sim_time: float, lost: bool) -> None:
+        with self.lock:
+            self._snap(world)
+            self.sim_time = sim_time
+            self.lost = lost
+
+
+def _publish_on_ticks(
+    ctx: ServiceContext,
+    state: _Shared,
+    mocap: Mocap,
+    pub_mocap: zenoh.Publisher,
+    pub_joints: zenoh.Publisher,
+    dt: float,
+) -> None:
+    """Every ``dt`` s on the clock: the mocap frame and the joint state, whatever a world step
+    costs (the world is stepped on another thread; a slow step delays the world, not the
+    streams)."""
     t0 = time.monotonic()
     k = 0
+    while not ctx.stop.is_set():
+        k += 1
+        wait = t0 + k * dt - time.monotonic()
+        if wait > 0:
+            if ctx.stop.wait(wait):
+                return
+        elif wait < -5 * dt:
+            log_limited(
+                ctx.log,
+                "clock",
+                logging.WARNING,
+                "sim clock %.1f ms late; re-synchronising",
+                -1e3 * wait,
+            )
+            t0 = time.monotonic() - k * dt
+        now = time.monotonic()
+        with state.lock:
+            position, quat, lost = state.position, state.quat, state.lost
+            tracks, fl, sim_time = state.tracks, state.flippers, state.sim_time
+        mocap.observe(now, sim_time, position, quat, valid=not lost)
+        for pose in mocap.due(now):
+            pub_mocap.put(encode(pose))
+        pub_joints.put(
+            encode(
+                SimJointsState(
+                    track_left=float(tracks[0]),
+                    track_right=float(tracks[1]),
+                    alpha_l=float(fl[0]),
+                    alpha_r=float(fl[1]),
+                    beta_l=float(fl[2]),
+                    beta_r=float(fl[3]),
+                )
+            )
+        )
+
+
+def _step_world(
+    ctx: ServiceContext,
+    state: _Shared,
+    world: QuasiStaticWorld,
+    commands: LatestValue,
+    dt: float,
+) -> None:
+    """Step the world every ``dt`` s by the real time elapsed (at most MAX_STEP at once)."""
     seen = 0
     cmd: SimJointsCommand | None = None
     cmd_t = -math.inf
     lost = False
-    overruns = 0
-    try:
-        while not ctx.stop.is_set():
-            k += 1
-            deadline = t0 + k * dt
-            wait = deadline - time.monotonic()
-            if wait > 0:
-                if ctx.stop.wait(wait):
-                    break
-            elif wait < -5 * dt:
-                overruns += 1
-                log_limited(
-                    ctx.log,
-                    "overrun",
-                    logging.WARNING,
-                    "world step %.1f ms late (%d overruns); re-synchronising",
-                    -1e3 * wait,
-                    overruns,
-                )
-                t0 = time.monotonic() - k * dt
-            now = time.monotonic()
-            # publish first, on the tick: what the mocap and the motors measured at the end
-            # of the last step, so the streams keep the clock's period whatever a step costs
-            sim_time = k * dt
-            position, quat = world.mocap()
-            mocap.observe(now, sim_time, position, quat, valid=not lost)
-            for pose in mocap.due(now):
-                pub_mocap.put(encode(pose))
-            js = world.joint_state()
-            tracks, fl = js.track_speeds, js.flippers
-            pub_joints.put(
-                encode(
-                    SimJointsState(
-                        track_left=float(tracks[0]),
-                        track_right=float(tracks[1]),
-                        alpha_l=float(fl[0]),
-                        alpha_r=float(fl[1]),
-                        beta_l=float(fl[2]),
-                        beta_r=float(fl[3]),
-                    )
-                )
+    sim_time = 0.0
+    last = time.monotonic()
+    next_t = last + dt
+    while not ctx.stop.is_set():
+        wait = next_t - time.monotonic()
+        if wait > 0 and ctx.stop.wait(wait):
+            return
+        now = time.monotonic()
+        next_t = max(next_t + dt, now + 0.25 * dt)
+        step = min(now - last, MAX_STEP)
+        if now - last > MAX_STEP:
+            log_limited(
+                ctx.log,
+                "slow",
+                logging.WARNING,
+                "world step %.0f ms after the last one: the world lags real time",
+                1e3 * (now - last),
             )
-            item = commands.latest()
-            if item is not None and item.count != seen:
-                seen = item.count
-                try:
-                    cmd = decode(item.payload, SimJointsCommand)
-                    cmd_t = item.t
-                except MessageError as exc:
-                    log_limited(
-                        ctx.log, "cmd", logging.WARNING, "sim/joints/command ignored: %s", exc
-                    )
-            flippers = world.flippers
-            tl = tr = 0.0
-            if cmd is not None:
-                flippers = np.array([cmd.alpha_l, cmd.alpha_r, cmd.beta_l, cmd.beta_r])
-                if now - cmd_t <= COMMAND_TIMEOUT and cmd.torque_enabled:
-                    tl, tr = cmd.track_left, cmd.track_right
-            if not lost:
-                try:
-                    world.step(dt, tl, tr, flippers)
-                except WorldError as exc:
-                    lost = True
-                    ctx.log.error("the robot left the world: %s (tracking lost from now on)", exc)
-    finally:
-        sub.undeclare()
+        last = now
+        item = commands.latest()
+        if item is not None and item.count != seen:
+            seen = item.count
+            try:
+                cmd = decode(item.payload, SimJointsCommand)
+                cmd_t = item.t
+            except MessageError as exc:
+                log_limited(ctx.log, "cmd", logging.WARNING, "sim/joints/command ignored: %s", exc)
+        flippers = world.flippers
+        tl = tr = 0.0
+        if cmd is not None:
+            flippers = np.array([cmd.alpha_l, cmd.alpha_r, cmd.beta_l, cmd.beta_r])
+            if now - cmd_t <= COMMAND_TIMEOUT and cmd.torque_enabled:
+                tl, tr = cmd.track_left, cmd.track_right
+        if not lost and step > 0:
+            try:
+                world.step(step, tl, tr, flippers)
+            except WorldError as exc:
+                lost = True
+                ctx.log.error("the robot left the world: %s (tracking lost from now on)", exc)
+        sim_time += step
+        state.update(world, sim_time, lost)
 
 
 def _args(p: argparse.ArgumentParser) -> None:

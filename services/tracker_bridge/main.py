@@ -99,6 +99,7 @@ def _body(ctx: ServiceContext) -> None:
     def publish(pose: Pose) -> None:
         pub.put(encode(pose))
 
+    ctx.ready()
     try:
         source.run(ctx, publish)
     finally:
