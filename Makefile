@@ -31,8 +31,17 @@ plan: bootstrap
 	$(BIN)/flipper plan step:angle=20 --start 0 0 --goal 1.5 0 \
 		--out out/plan/plan.json --figure out/plan/plan.png
 
+# The suite runs in two phases: everything but the real-time system tests on both cores,
+# then the real-time tests (seven service processes in a 100 Hz loop each) one after another
+# on an otherwise idle machine, so a planner test on the other core cannot starve them.
+# Both phases always run; the target fails if either does.
 test: bootstrap
-	$(BIN)/ruff check $(LINT_PATHS) && $(BIN)/mypy $(TYPE_PATHS) && $(BIN)/pytest -q -n 2 --dist loadgroup
+	$(BIN)/ruff check $(LINT_PATHS) && $(BIN)/mypy $(TYPE_PATHS)
+	@status=0; \
+	$(BIN)/pytest -q -n 2 --dist loadgroup -m "not realtime" || status=1; \
+	$(BIN)/pytest -q -m realtime || status=1; \
+	if [ $$status -ne 0 ]; then echo "make test: FAILED (see above)" >&2; fi; \
+	exit $$status
 
 lint: bootstrap
 	$(BIN)/ruff check $(LINT_PATHS)

@@ -119,6 +119,15 @@ class TrackerBridgeConfig(_Section):
         description="explicit transform [x, y, z, qx, qy, qz, qw] (instead of replay_align)",
     )
     dropout_timeout: float = Field(0.05, gt=0, description="s without a frame: a dropout")
+    natnet_server: str = Field("127.0.0.1", description="Motive's address (NatNet)")
+    natnet_command_port: int = Field(1510, ge=1, le=65535)
+    natnet_data_port: int = Field(1511, ge=0, le=65535, description="0: any free port")
+    natnet_multicast: str | None = Field(
+        None, description="multicast group (e.g. 239.255.42.99); None: unicast"
+    )
+    natnet_local: str = Field("127.0.0.1", description="local address to receive on")
+    rigid_body_id: int = Field(1, ge=0, description="Motive's streaming id of the robot's body")
+    up_axis: Literal["y", "z"] = Field("y", description="Motive's up axis (Y-up is its default)")
 
     @field_validator("mocap_to_world")
     @classmethod

@@ -7,7 +7,8 @@ Sources (``[tracker_bridge] source``):
   at the recorded rate, optionally looped, aligned so the run starts at the world origin
   facing +x (or with an explicit mocap-to-world transform); ``source_stamp`` is the bag's
   own (2019) time;
-- ``natnet``: Motive's NatNet stream (a later issue; the seam is :class:`PoseSource`).
+- ``natnet``: Motive's NatNet stream (``services.tracker_bridge.natnet_source``: our own
+  rigid-body codec for NatNet 3.x/4.x, unicast or multicast, Y-up or Z-up).
 
 Dropouts (no frame for ``dropout_timeout``) and invalid frames are logged (rate-limited);
 an invalid frame is republished with ``valid: false`` so consumers know tracking is lost.
@@ -89,7 +90,9 @@ def make_source(cfg: DeploymentConfig) -> PoseSource:
         from services.tracker_bridge.replay_source import ReplaySource
 
         return ReplaySource(cfg)
-    raise ValueError("the natnet source is not available yet (a later issue); use sim or replay")
+    from services.tracker_bridge.natnet_source import NatNetSource
+
+    return NatNetSource(cfg)
 
 
 def _body(ctx: ServiceContext) -> None:
@@ -125,7 +128,9 @@ def _over(args: argparse.Namespace) -> dict[str, Any]:
 def _check(cfg: DeploymentConfig) -> None:
     tc = cfg.tracker_bridge
     if tc.source == "natnet":
-        raise ValueError("tracker_bridge.source natnet is not available yet (a later issue)")
+        from services.tracker_bridge.natnet_source import NatNetSource
+
+        NatNetSource(cfg)  # validates mocap_to_world; opens no socket
     if tc.source == "replay":
         if tc.replay_bag is None:
             raise ValueError("tracker_bridge.source replay needs replay_bag (--bag FILE)")
@@ -136,7 +141,7 @@ def _check(cfg: DeploymentConfig) -> None:
 
 main = main_of(
     "tracker_bridge",
-    "Republishes the motion-capture pose (sim, replay) as tracker/pose.",
+    "Republishes the motion-capture pose (sim, replay, natnet) as tracker/pose.",
     _body,
     _args,
     _over,
