@@ -196,6 +196,15 @@ class SimConfig(_Section):
     flipper_speed_max: float = Field(4.8, gt=0, description="rad/s the flipper motors turn at most")
     track_time_constant: float = Field(0.02, ge=0, description="s, first-order track speed lag")
     seed: int = 0
+    wire: bool = Field(
+        False,
+        description="speak the real protocols: the servos as an emulated Dynamixel bus on a "
+        "pty (wire_port), the mocap as a NatNet server (the tracker bridge's natnet_* settings)",
+    )
+    wire_port: str = Field(
+        "/tmp/flipper-sim-dynamixel", description="path of the emulated bus (a symlink to a pty)"
+    )
+    natnet_version: Literal["3.1", "4.1"] = "4.1"
 
 
 class DeploymentConfig(_Section):

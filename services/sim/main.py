@@ -26,6 +26,7 @@ import logging
 import math
 import threading
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -128,9 +129,10 @@ def _body(ctx: ServiceContext) -> None:
     pub_joints = ctx.session.declare_publisher(ctx.keys.sim_joints_state, express=True)
     mocap = Mocap(sc.mocap_noise_position, sc.mocap_noise_angle, sc.mocap_latency, sc.seed)
     state = _Shared(world)
+    natnet = _natnet_server(ctx.cfg) if sc.wire else None
     clock = threading.Thread(
         target=_publish_on_ticks,
-        args=(ctx, state, mocap, pub_mocap, pub_joints, 1.0 / sc.rate),
+        args=(ctx, state, mocap, pub_mocap, pub_joints, 1.0 / sc.rate, natnet),
         name="sim-clock",
         daemon=True,
     )
@@ -141,7 +143,40 @@ def _body(ctx: ServiceContext) -> None:
     finally:
         ctx.stop.set()
         clock.join(timeout=2.0)
+        if natnet is not None:
+            natnet.server.stop()
         sub.undeclare()
+
+
+@dataclass
+class _NatNet:
+    server: Any
+    body_id: int
+
+
+def _natnet_server(cfg: DeploymentConfig) -> _NatNet:
+    """The world's motion capture as a NatNet server (Motive's stand-in), as the tracker
+    bridge's ``natnet`` source is configured to reach it."""
+    from services.tracker_bridge.natnet_emulator import NatNetServer
+    from services.tracker_bridge.natnet_protocol import NATNET_3_1, NATNET_4_1
+
+    tc = cfg.tracker_bridge
+    server = NatNetServer(
+        natnet_version=NATNET_4_1 if cfg.sim.natnet_version == "4.1" else NATNET_3_1,
+        up_axis=tc.up_axis,
+        host=tc.natnet_server,
+        command_port=tc.natnet_command_port,
+    )
+    server.start()
+    log.info(
+        "motion capture served as NatNet %s on %s:%d (rigid body %d, %s-up)",
+        cfg.sim.natnet_version,
+        tc.natnet_server,
+        server.command_port,
+        tc.rigid_body_id,
+        tc.up_axis,
+    )
+    return _NatNet(server, tc.rigid_body_id)
 
 
 class _Shared:
@@ -172,6 +207,7 @@ def _publish_on_ticks(
     pub_mocap: zenoh.Publisher,
     pub_joints: zenoh.Publisher,
     dt: float,
+    natnet: _NatNet | None = None,
 ) -> None:
     """Every ``dt`` s on the clock: the mocap frame and the joint state, whatever a world step
     costs (the world is stepped on another thread; a slow step delays the world, not the
@@ -200,6 +236,14 @@ def _publish_on_ticks(
         mocap.observe(now, sim_time, position, quat, valid=not lost)
         for pose in mocap.due(now):
             pub_mocap.put(encode(pose))
+            if natnet is not None:
+                natnet.server.send_pose(
+                    natnet.body_id,
+                    pose.position,
+                    pose.orientation,
+                    pose.valid,
+                    timestamp=pose.source_stamp,
+                )
         pub_joints.put(
             encode(
                 SimJointsState(
