@@ -67,6 +67,20 @@ def local_env(port: int, **sections: dict[str, Any]) -> dict[str, str]:
     return env
 
 
+def wire_env(port: int) -> dict[str, str]:
+    """``--wire``: the world speaks the real protocols and the production drivers use them:
+    an emulated Dynamixel bus on a pty (unique per run) and a NatNet server on a free port."""
+    bus = f"/tmp/flipper-{port}-dynamixel"
+    return {
+        "FLIPPER_SIM__WIRE": "true",
+        "FLIPPER_SIM__WIRE_PORT": bus,
+        "FLIPPER_SERVO_DRIVER__BACKEND": "dynamixel",
+        "FLIPPER_SERVO_DRIVER__PORT": bus,
+        "FLIPPER_TRACKER_BRIDGE__SOURCE": "natnet",
+        "FLIPPER_TRACKER_BRIDGE__NATNET_COMMAND_PORT": str(free_port()),
+    }
+
+
 class RunRecorder:
     """Records the run's streams; the callbacks only append (bytes, receive time)."""
 
@@ -154,6 +168,7 @@ def run_demo(
     live: bool = True,
     extra_env: dict[str, str] | None = None,
     timeout: float = 900.0,
+    wire: bool = False,
 ) -> dict[str, Any]:
     """Bring the simulation up, plan, follow, record, report; returns the summary."""
     from shared.client import client_session, execute, plan
@@ -169,6 +184,8 @@ def run_demo(
         mapper={"map": scenario, "start": list(start), "goal": list(goal)},
         sim={"map": scenario, "start": [start[0], start[1], 0.0]},
     )
+    if wire:
+        env.update(wire_env(port))
     env.update(extra_env or {})
     spec, cfg_path = load_spec(None)
     out.mkdir(parents=True, exist_ok=True)
@@ -212,6 +229,7 @@ def run_demo(
         out,
         extra={
             "scenario": scenario,
+            "wire": wire,
             "plan_query_round_trip": round_trip,
             "planning_time": reply.planning_time,
             "services_died": [f"{n} (exit {c})" for n, c in dead],
@@ -256,6 +274,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             goal=tuple(args.goal),
             step=args.step,
             live=not args.quiet,
+            wire=args.wire,
         )
     except RuntimeError as exc:
         sys.stderr.write(f"flipper demo: {exc}\n")
@@ -290,4 +309,10 @@ def add_demo_command(sub: Any) -> None:
     p.add_argument("--replay", metavar="BAG", help="replay a recorded run instead (pose only)")
     p.add_argument("--duration", type=float, help="--replay: s to record (default: the bag's)")
     p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.add_argument(
+        "--wire",
+        action="store_true",
+        help="the simulated world speaks the real protocols (an emulated Dynamixel bus, a "
+        "NatNet server) and the production servo driver and tracker bridge use them",
+    )
     p.set_defaults(func=_cmd_demo)

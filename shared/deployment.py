@@ -178,6 +178,11 @@ class FollowerConfig(_Section):
 class ServoDriverConfig(_Section):
     robot: str | None = None
     backend: Literal["sim", "dynamixel"] = "sim"
+    port: str | None = Field(None, description="dynamixel: serial port (None: the robot file's)")
+    dry_run: bool = Field(
+        False, description="dynamixel: torque stays off, nothing is written; commands are logged"
+    )
+    torque_off_on_exit: bool = Field(False, description="dynamixel: torque off at shutdown")
     watchdog: float = Field(0.1, gt=0, description="s without a command: tracks stop")
     state_rate: float = Field(100.0, ge=50, description="Hz of servo/state")
     joint_state_timeout: float = Field(0.1, gt=0, description="s without sim joint state: error")

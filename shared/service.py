@@ -48,6 +48,10 @@ LOG_FORMAT = "%(asctime)s.%(msecs)03d %(name)s %(levelname)s %(message)s"
 EXIT_OK, EXIT_CONFIG, EXIT_RUNTIME = 0, 2, 1
 
 
+class StartupError(RuntimeError):
+    """A service cannot start (hardware missing, ...): logged as one line, exit code 1."""
+
+
 class RateLimiter:
     """``allow(key)`` is true at most once per ``period`` seconds per key (monotonic clock)."""
 
@@ -229,6 +233,9 @@ def run_service(
         finally:
             if ctx.token is not None:
                 ctx.token.undeclare()
+    except StartupError as exc:
+        log.error("cannot start: %s", exc)
+        code = EXIT_RUNTIME
     except Exception:
         log.exception("failed")
         code = EXIT_RUNTIME

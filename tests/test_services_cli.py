@@ -61,8 +61,9 @@ def test_bad_config_file_is_a_clear_error(script: str, tmp_path: Path) -> None:
 def test_service_specific_bad_values(tmp_path: Path) -> None:
     r = _run("flipper-mapper", "--map", "nosuchscenario")
     assert r.returncode == 2 and "mapper.map" in r.stderr, r.stderr
-    r = _run("flipper-servo-driver", "--backend", "dynamixel")
-    assert r.returncode == 2 and "dynamixel" in r.stderr.lower(), r.stderr
+    r = _run("flipper-servo-driver", "--backend", "dynamixel", "--port", str(tmp_path / "nodev"))
+    assert r.returncode == 2 and "does not exist" in r.stderr and "nodev" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
     r = _run("flipper-tracker-bridge", "--source", "replay")
     assert r.returncode == 2 and "replay_bag" in r.stderr, r.stderr
     r = _run("flipper-tracker-bridge", "--source", "replay", "--bag", str(tmp_path / "no.bag"))

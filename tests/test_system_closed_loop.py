@@ -18,9 +18,16 @@ pytestmark = [pytest.mark.slow, pytest.mark.realtime, pytest.mark.xdist_group("r
 RATE = 100.0
 
 
-@pytest.mark.parametrize("scenario", ["step:angle=20", "ramp:angle=10"])
-def test_crosses_in_closed_loop(scenario: str, tmp_path: Path) -> None:
-    summary = run_demo(scenario, tmp_path, live=False)
+@pytest.mark.parametrize(
+    "scenario, wire",
+    [("step:angle=20", False), ("ramp:angle=10", False), ("step:angle=20", True)],
+    ids=["step20", "ramp10", "step20-wire"],
+)
+def test_crosses_in_closed_loop(scenario: str, wire: bool, tmp_path: Path) -> None:
+    """wire: the world's servos are an emulated Dynamixel bus on a pty and its mocap a NatNet
+    server; the production servo driver (dynamixel-sdk) and tracker bridge (natnet) drive it."""
+    summary = run_demo(scenario, tmp_path, live=False, wire=wire)
+    assert summary["wire"] is wire
     assert summary["final_state"] == "done", summary["stop_reasons"]
     assert summary["stop_reasons"] == []
     # past the obstacle: its far side is at most 0.54 + 0.6 * (cos 20 + sin 20) < 1.31 m ahead
@@ -32,5 +39,10 @@ def test_crosses_in_closed_loop(scenario: str, tmp_path: Path) -> None:
     assert abs(summary["pose_rate_hz"] - RATE) <= 0.05 * RATE, summary["pose_rate_hz"]
     assert summary["success"], summary["checks"]
     assert summary["services_died"] == []
+    if wire:
+        logs = tmp_path / "logs"
+        assert "emulated Dynamixel bus" in (logs / "sim.log").read_text()
+        assert "NatNet source" in (logs / "tracker_bridge.log").read_text()
+        assert "flipper.servo_driver.dynamixel" in (logs / "servo_driver.log").read_text()
     for name in ("position", "orientation", "flippers", "tracks", "plan"):
         assert (tmp_path / f"{name}.png").stat().st_size > 10_000, name

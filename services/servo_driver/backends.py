@@ -1,7 +1,8 @@
-"""Servo backends: ``sim`` (the simulated world's motors over ``sim/joints/*``).
+"""Servo backends behind :class:`~services.servo_driver.core.ServoBackend`:
 
-The Dynamixel backend (real XM430s over dynamixel-sdk) plugs in here behind the same
-:class:`~services.servo_driver.core.ServoBackend` protocol.
+- ``sim``: the simulated world's motors over ``sim/joints/*`` (Zenoh);
+- ``dynamixel``: real XM430s (or the emulated bus of ``flipper-sim --wire``) with the
+  official dynamixel-sdk (``services.servo_driver.dynamixel_backend``).
 """
 
 from __future__ import annotations
@@ -11,10 +12,11 @@ import logging
 import numpy as np
 import zenoh
 
-from services.servo_driver.core import BackendState, Targets
+from services.servo_driver.core import BackendState, ServoBackend, Targets
 from shared.codec import MessageError, decode, encode
 from shared.keys import Keys
 from shared.messages import SimJointsCommand, SimJointsState
+from shared.robot import RobotModel
 from shared.service import LatestValue, log_limited
 
 __all__ = ["SimBackend", "make_backend"]
@@ -86,9 +88,24 @@ class SimBackend:
         self._pub.undeclare()
 
 
-def make_backend(name: str, session: zenoh.Session, keys: Keys, state_timeout: float) -> SimBackend:
+def make_backend(
+    name: str,
+    session: zenoh.Session,
+    keys: Keys,
+    state_timeout: float,
+    robot: RobotModel,
+    *,
+    port: str | None = None,
+    dry_run: bool = False,
+) -> ServoBackend:
+    """The backend called ``name``: ``sim`` or ``dynamixel`` (connected: its start-up checks
+    ran; a missing or wrong servo raises ``DynamixelError`` naming the joint and ID)."""
     if name == "sim":
         return SimBackend(session, keys, state_timeout)
-    raise ValueError(
-        f"servo backend {name!r} is not available yet (the dynamixel backend is issue 4's)"
-    )
+    if name == "dynamixel":
+        from services.servo_driver.dynamixel_backend import DynamixelBackend
+
+        backend = DynamixelBackend.from_robot(robot, dry_run=dry_run, port=port)
+        backend.connect()
+        return backend
+    raise ValueError(f"unknown servo backend {name!r} (sim or dynamixel)")

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import time
 from typing import Any
 
@@ -24,7 +25,7 @@ from shared.codec import MessageError, decode, encode
 from shared.deployment import DeploymentConfig
 from shared.messages import JOINTS, JointReport, ServoCommand, ServoState
 from shared.robot import load_robot
-from shared.service import LatestValue, ServiceContext, log_limited, main_of
+from shared.service import LatestValue, ServiceContext, StartupError, log_limited, main_of
 
 log = logging.getLogger("flipper.servo_driver")
 
@@ -70,8 +71,25 @@ def state_message(st: BackendState | None, targets: Targets) -> ServoState:
 def _body(ctx: ServiceContext) -> None:
     sc = ctx.cfg.servo_driver
     robot = load_robot(sc.robot)
-    core = DriverCore(limits_of(robot), sc.watchdog, np.zeros(4))
-    backend = make_backend(sc.backend, ctx.session, ctx.keys, sc.joint_state_timeout)
+    from services.servo_driver.dynamixel_backend import DynamixelError
+
+    try:
+        backend = make_backend(
+            sc.backend,
+            ctx.session,
+            ctx.keys,
+            sc.joint_state_timeout,
+            robot,
+            port=sc.port,
+            dry_run=sc.dry_run,
+        )
+    except DynamixelError as exc:
+        raise StartupError(str(exc)) from None
+    # start from where the flippers are (never command a jump to 0 at the first tick); the
+    # first read of the dynamixel backend writes zero tracks and no flipper goal
+    first = backend.read(time.monotonic())
+    flippers0 = first.flippers if first is not None and first.error is None else np.zeros(4)
+    core = DriverCore(limits_of(robot), sc.watchdog, flippers0)
     commands = LatestValue()
     sub = ctx.session.declare_subscriber(ctx.keys.servo_command, commands.callback)
     pub = ctx.session.declare_publisher(ctx.keys.servo_state, express=True)
@@ -116,13 +134,23 @@ def _body(ctx: ServiceContext) -> None:
             backend.send(Targets(0.0, 0.0, last.flippers, watchdog=True))
         finally:
             sub.undeclare()
-            backend.close()
+            if sc.backend == "dynamixel":
+                backend.close(torque_off=sc.torque_off_on_exit)  # type: ignore[call-arg]
+            else:
+                backend.close()
 
 
 def _args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", choices=("sim", "dynamixel"), help="servo backend (default sim)")
     p.add_argument("--robot", help="robot TOML file (default: the built-in robot)")
     p.add_argument("--watchdog", type=float, help="s without a command before the tracks stop")
+    p.add_argument("--port", help="dynamixel: serial port (default: the robot file's)")
+    p.add_argument(
+        "--dry-run",
+        action="store_true",
+        default=None,
+        help="dynamixel: torque off, nothing written; the commands are logged",
+    )
 
 
 def _over(args: argparse.Namespace) -> dict[str, Any]:
@@ -130,16 +158,19 @@ def _over(args: argparse.Namespace) -> dict[str, Any]:
         "servo_driver.backend": args.backend,
         "servo_driver.robot": args.robot,
         "servo_driver.watchdog": args.watchdog,
+        "servo_driver.port": args.port,
+        "servo_driver.dry_run": args.dry_run,
     }
 
 
 def _check(cfg: DeploymentConfig) -> None:
-    load_robot(cfg.servo_driver.robot)
-    if cfg.servo_driver.backend != "sim":
-        raise ValueError(
-            f"servo_driver.backend {cfg.servo_driver.backend!r} is not available yet "
-            "(the Dynamixel backend is a later issue); use sim"
-        )
+    robot = load_robot(cfg.servo_driver.robot)
+    if cfg.servo_driver.backend == "dynamixel":
+        from services.servo_driver.dxl_config import dynamixel_config
+
+        port = cfg.servo_driver.port or dynamixel_config(robot).port  # [servos], validated
+        if not os.path.exists(port):
+            raise ValueError(f"servo_driver: the serial port {port} does not exist (plugged in?)")
 
 
 main = main_of(

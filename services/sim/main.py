@@ -32,20 +32,20 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from services.sim.motors import BusMotors, MotorLink, ZenohMotors
 from services.sim.world import QuasiStaticWorld, WorldError
-from shared.codec import MessageError, decode, encode
+from shared.codec import encode
 from shared.deployment import DeploymentConfig
 from shared.elevation import MapError
 from shared.inflation import inflate_map
 from shared.maps import load_map
-from shared.messages import Pose, SimJointsCommand, SimJointsState
+from shared.messages import Pose, SimJointsState
 from shared.pose import matrix_from_quaternion, quaternion_from_matrix
 from shared.robot import load_robot
 from shared.service import LatestValue, ServiceContext, log_limited, main_of
 
 log = logging.getLogger("flipper.sim")
 
-COMMAND_TIMEOUT = 0.2  # s: motor commands older than this no longer drive the tracks
 MAX_STEP = 0.05  # s: the most world time one step integrates (a slower step lags real time)
 
 
@@ -130,6 +130,7 @@ def _body(ctx: ServiceContext) -> None:
     mocap = Mocap(sc.mocap_noise_position, sc.mocap_noise_angle, sc.mocap_latency, sc.seed)
     state = _Shared(world)
     natnet = _natnet_server(ctx.cfg) if sc.wire else None
+    motors: MotorLink = BusMotors(robot, sc.wire_port) if sc.wire else ZenohMotors(commands)
     clock = threading.Thread(
         target=_publish_on_ticks,
         args=(ctx, state, mocap, pub_mocap, pub_joints, 1.0 / sc.rate, natnet),
@@ -139,12 +140,13 @@ def _body(ctx: ServiceContext) -> None:
     clock.start()
     ctx.ready()
     try:
-        _step_world(ctx, state, world, commands, 1.0 / sc.rate)
+        _step_world(ctx, state, world, motors, 1.0 / sc.rate)
     finally:
         ctx.stop.set()
         clock.join(timeout=2.0)
         if natnet is not None:
             natnet.server.stop()
+        motors.close()
         sub.undeclare()
 
 
@@ -262,13 +264,10 @@ def _step_world(
     ctx: ServiceContext,
     state: _Shared,
     world: QuasiStaticWorld,
-    commands: LatestValue,
+    motors: MotorLink,
     dt: float,
 ) -> None:
     """Step the world every ``dt`` s by the real time elapsed (at most MAX_STEP at once)."""
-    seen = 0
-    cmd: SimJointsCommand | None = None
-    cmd_t = -math.inf
     lost = False
     sim_time = 0.0
     last = time.monotonic()
@@ -289,27 +288,17 @@ def _step_world(
                 1e3 * (now - last),
             )
         last = now
-        item = commands.latest()
-        if item is not None and item.count != seen:
-            seen = item.count
-            try:
-                cmd = decode(item.payload, SimJointsCommand)
-                cmd_t = item.t
-            except MessageError as exc:
-                log_limited(ctx.log, "cmd", logging.WARNING, "sim/joints/command ignored: %s", exc)
-        flippers = world.flippers
-        tl = tr = 0.0
-        if cmd is not None:
-            flippers = np.array([cmd.alpha_l, cmd.alpha_r, cmd.beta_l, cmd.beta_r])
-            if now - cmd_t <= COMMAND_TIMEOUT and cmd.torque_enabled:
-                tl, tr = cmd.track_left, cmd.track_right
+        cmd = motors.command(now)
+        flippers = world.flippers if cmd.flippers is None else cmd.flippers
         if not lost and step > 0:
             try:
-                world.step(step, tl, tr, flippers)
+                world.step(step, cmd.track_left, cmd.track_right, flippers)
             except WorldError as exc:
                 lost = True
                 ctx.log.error("the robot left the world: %s (tracking lost from now on)", exc)
         sim_time += step
+        js = world.joint_state()
+        motors.report(js.track_speeds, js.flippers)
         state.update(world, sim_time, lost)
 
 
