@@ -156,6 +156,9 @@ def _build_parser() -> argparse.ArgumentParser:
     from shared.demo import add_demo_command
 
     add_demo_command(sub)
+    from shared.calibrate import add_calibrate_command
+
+    add_calibrate_command(sub)
     return parser
 
 

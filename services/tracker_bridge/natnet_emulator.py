@@ -125,6 +125,7 @@ class NatNetServer:
         self.server_version = Version(*(int(v) for v in server_version))
         self.client_timeout = client_timeout
         self.markers = markers
+        self._loose: list[tuple[float, float, float]] = []
         self._clock = clock
         self._t0 = clock()
         self._lock = threading.Lock()
@@ -261,6 +262,13 @@ class NatNetServer:
         with self._lock:
             self._bodies.pop(int(body_id), None)
 
+    def set_loose_markers(self, positions: Sequence[Sequence[float]]) -> None:
+        """Unlabeled markers (world frame, m) that belong to no rigid body, e.g. a calibration
+        marker on the floor; sent as legacy ("other") markers, in Motive's axes."""
+        pts = [tuple(float(v) for v in p) for p in positions]
+        with self._lock:
+            self._loose = [(p[0], p[1], p[2]) for p in pts]
+
     def build_frame(self, timestamp: float | None = None) -> Frame:
         """The next frame (advances the frame number), in Motive's axes."""
         now = self._clock() - self._t0
@@ -269,6 +277,9 @@ class NatNetServer:
             self._frame_number += 1
             number = self._frame_number
             bodies = sorted(self._bodies.items())
+            loose = list(self._loose)
+        if self.up_axis == "y":
+            loose = [world_to_motive_position(p) for p in loose]
         rigid_bodies: list[RigidBody] = []
         marker_sets: list[MarkerSet] = []
         labeled: list[LabeledMarker] = []
@@ -293,6 +304,7 @@ class NatNetServer:
             frame_number=number,
             rigid_bodies=tuple(rigid_bodies),
             marker_sets=tuple(marker_sets),
+            legacy_markers=tuple((float(p[0]), float(p[1]), float(p[2])) for p in loose),
             labeled_markers=tuple(labeled),
             timestamp=now if timestamp is None else float(timestamp),
             stamp_camera_mid_exposure=max(0, ticks - latency),
