@@ -53,7 +53,9 @@ def test_dry_run_moves_nothing(tmp_path: Path) -> None:
         finally:
             status.close()
         assert last.state == "stopped" and last.reason, last
-        assert last.reason.startswith(("prepare_timeout", "servo")), last.reason
+        # nothing moves: the flippers never reach configuration 0 (prepare_timeout), or they
+        # are there already and the tracks are commanded while the pose stays (pose_frozen)
+        assert last.reason.startswith(("prepare_timeout", "servo", "pose_frozen")), last.reason
         assert last.position is not None
         assert abs(last.position[0] - x) < 1e-3 and abs(last.position[1] - y) < 1e-3
     log = (tmp_path / "servo_driver.log").read_text()

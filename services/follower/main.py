@@ -110,7 +110,9 @@ class Follower:
         self._servo_cache: tuple[int, ServoSample | None] = (0, None)
         self.last_pose: PoseSample | None = None
         self.step_times: collections.deque[float] = collections.deque(maxlen=200)
-        self.pose_times: collections.deque[float] = collections.deque(maxlen=200)
+        # (receive time, arrival count) of recent poses: the input's arrival rate counts every
+        # pose that reached the subscriber, also those a newer one replaced before a step
+        self.pose_arrivals: collections.deque[tuple[float, int]] = collections.deque(maxlen=200)
 
     # --- inputs ---------------------------------------------------------------------------
     def servo_sample(self) -> ServoSample | None:
@@ -268,9 +270,22 @@ def _rate(times: collections.deque[float]) -> float:
     return (len(times) - 1) / span
 
 
+def _arrival_rate(arrivals: collections.deque[tuple[float, int]]) -> float:
+    """Arrivals per second over the recent (time, count) pairs (0 when stale)."""
+    if len(arrivals) < 2:
+        return 0.0
+    (t0, c0), (t1, c1) = arrivals[0], arrivals[-1]
+    if t1 <= t0 or time.monotonic() - t1 > 0.5:
+        return 0.0
+    return (c1 - c0) / (t1 - t0)
+
+
 def _status(f: Follower, run: Run | None) -> FollowerStatus:
     pose = f.last_pose
-    common: dict[str, Any] = {"loop_rate": _rate(f.step_times), "pose_rate": _rate(f.pose_times)}
+    common: dict[str, Any] = {
+        "loop_rate": _rate(f.step_times),
+        "pose_rate": _arrival_rate(f.pose_arrivals),
+    }
     if pose is not None and pose.valid:
         common.update(
             position=tuple(float(v) for v in pose.origin),
@@ -376,7 +391,7 @@ def _body(ctx: ServiceContext) -> None:
                 except MessageError as exc:
                     log_limited(ctx.log, "pose", logging.WARNING, "tracker/pose ignored: %s", exc)
                     continue
-                f.pose_times.append(item.t)
+                f.pose_arrivals.append((item.t, item.count))
                 if not m.valid:
                     log_limited(ctx.log, "invalid", logging.WARNING, "invalid pose ignored")
                     continue
