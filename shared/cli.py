@@ -159,6 +159,9 @@ def _build_parser() -> argparse.ArgumentParser:
     from shared.calibrate import add_calibrate_command
 
     add_calibrate_command(sub)
+    from shared.security import add_security_command
+
+    add_security_command(sub)
     return parser
 
 

@@ -1,6 +1,7 @@
 """Thin Zenoh clients of the contract: what the operator commands and the tests use.
 
-- :func:`client_session`: a client-mode session to the deployment's router.
+- :func:`client_session`: a client-mode session to the deployment's router, authenticated
+  (``[security] mode = "usrpwd"``) as ``operator`` (or ``[security] identity``).
 - :func:`plan`: one ``plan`` query -> the plan reply or the error reply (never silence: no
   reply at all becomes a :class:`ClientError`).
 - :func:`execute`, :func:`stop`, :func:`wait_alive`.
@@ -14,7 +15,7 @@ from collections.abc import Iterable
 import zenoh
 
 from shared.codec import MessageError, decode, encode
-from shared.deployment import DeploymentConfig
+from shared.deployment import OPERATOR, DeploymentConfig
 from shared.keys import Keys
 from shared.messages import (
     ErrorReply,
@@ -34,8 +35,16 @@ class ClientError(RuntimeError):
     """No answer, or an answer that is not a message of the contract."""
 
 
-def client_session(cfg: DeploymentConfig) -> zenoh.Session:
-    return open_session(zenoh_config(cfg, mode="client"), "flipper client")
+def client_session(cfg: DeploymentConfig, identity: str | None = None) -> zenoh.Session:
+    """A client session; ``identity`` None: ``[security] identity``, else ``operator``.
+
+    Raises :class:`shared.deployment.DeploymentError` when the identity's credentials file
+    is missing, RuntimeError when the router is unreachable or refuses the credentials.
+    """
+    conf = zenoh_config(cfg, mode="client", identity=identity)
+    who = identity or cfg.security.identity or OPERATOR
+    what = "flipper client" if cfg.security.mode == "none" else f"flipper client ({who})"
+    return open_session(conf, what)
 
 
 def query(

@@ -1,6 +1,7 @@
 """The deployment configuration: every service's settings, typed and validated in one place.
 
-One TOML file per deployment (``compose/*.toml``), one section per service, plus ``[zenoh]``.
+One TOML file per deployment (``compose/*.toml``), one section per service, plus ``[zenoh]``
+and ``[security]`` (authentication and access control, ``shared.security``).
 Every field has a default, so an empty file (or none) is the all-in-one simulation on this
 host. Values come, lowest priority first, from: the defaults here, the file
 (``--config FILE`` or ``FLIPPER_CONFIG``), environment variables ``FLIPPER_<SECTION>__<FIELD>``
@@ -26,12 +27,16 @@ __all__ = [
     "DeploymentConfig",
     "DeploymentError",
     "FollowerConfig",
+    "IDENTITIES",
     "MapperConfig",
+    "OPERATOR",
     "PlannerServiceConfig",
+    "SecuritySettings",
     "ServoDriverConfig",
     "SimConfig",
     "TrackerBridgeConfig",
     "ZenohSettings",
+    "is_simulated",
     "load_deployment",
 ]
 
@@ -44,6 +49,9 @@ SERVICE_NAMES = (
     "servo_driver",
     "sim",
 )
+OPERATOR = "operator"
+# who authenticates to the router: every service by its name, and the operator's tools
+IDENTITIES = (*SERVICE_NAMES, OPERATOR)
 _PREFIX = re.compile(r"[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*\Z")
 
 
@@ -212,8 +220,53 @@ class SimConfig(_Section):
     natnet_version: Literal["3.1", "4.1"] = "4.1"
 
 
+class SecuritySettings(_Section):
+    """Authentication and access control of the Zenoh network (``shared.security``)."""
+
+    mode: Literal["none", "usrpwd"] = Field(
+        "none",
+        description="none: open network; usrpwd: user/password per identity and the "
+        "router's access-control policy (default deny)",
+    )
+    credentials: str | None = Field(
+        None,
+        description="directory of flipper security init (<identity>.password, users.txt); "
+        "relative paths are from the working directory",
+    )
+    identity: str | None = Field(
+        None, description="identity of the operator tools' sessions (default operator)"
+    )
+    simulated: bool | None = Field(
+        None,
+        description="allow the sim/** keys (None: when the servo driver's backend or the "
+        "tracker bridge's source is sim, or sim.wire is on)",
+    )
+
+    @field_validator("identity")
+    @classmethod
+    def _known_identity(cls, v: str | None) -> str | None:
+        if v is not None and v not in IDENTITIES:
+            raise ValueError(f"identity {v!r} is not one of {', '.join(IDENTITIES)}")
+        return v
+
+    @model_validator(mode="after")
+    def _credentials_dir(self) -> SecuritySettings:
+        if self.mode == "usrpwd":
+            if self.credentials is None:
+                raise ValueError(
+                    'mode "usrpwd" needs credentials = DIR (made by flipper security init DIR)'
+                )
+            if not Path(self.credentials).is_dir():
+                raise ValueError(
+                    f"credentials directory {self.credentials!r} does not exist "
+                    f"(flipper security init {self.credentials} makes it)"
+                )
+        return self
+
+
 class DeploymentConfig(_Section):
     zenoh: ZenohSettings = ZenohSettings()
+    security: SecuritySettings = SecuritySettings()
     mapper: MapperConfig = MapperConfig()
     planner: PlannerServiceConfig = PlannerServiceConfig()
     tracker_bridge: TrackerBridgeConfig = TrackerBridgeConfig()
@@ -224,6 +277,32 @@ class DeploymentConfig(_Section):
     @model_validator(mode="after")
     def _same_robot_hint(self) -> DeploymentConfig:
         return self
+
+    @model_validator(mode="after")
+    def _secure_topology(self) -> DeploymentConfig:
+        if self.security.mode == "none":
+            return self
+        if self.zenoh.mode != "client":
+            raise ValueError(
+                f'security mode "{self.security.mode}" needs zenoh.mode = "client": a peer\'s '
+                "own links bypass the router's access control"
+            )
+        if self.zenoh.router_connect:
+            raise ValueError(
+                'security mode "usrpwd" cannot link routers (zenoh.router_connect): a '
+                "router link is authenticated one way only, and the connecting router's "
+                "access control denies everything on it; connect every service to one "
+                "router (or use mutual TLS, a later step)"
+            )
+        return self
+
+
+def is_simulated(cfg: DeploymentConfig) -> bool:
+    """Whether the ``sim/**`` keys exist in this deployment (``[security] simulated``, else
+    the servo driver's backend or the tracker bridge's source is ``sim``, or ``sim.wire``)."""
+    if cfg.security.simulated is not None:
+        return cfg.security.simulated
+    return cfg.servo_driver.backend == "sim" or cfg.tracker_bridge.source == "sim" or cfg.sim.wire
 
 
 def _problems(exc: ValidationError) -> str:

@@ -12,6 +12,10 @@ Each command is a thin Zenoh client (client mode, to the deployment's router):
 - ``flipper map patch FILE.npz``: send new heights for a sub-rectangle of the live map and
   wait until the mapper publishes them.
 
+With ``[security] mode = "usrpwd"`` every command authenticates as ``operator`` (or
+``[security] identity``): the only identity the access-control policy lets execute a plan,
+stop the robot or patch the map (``shared.security``).
+
 Exit codes: 0 ok; 1 no answer / internal; 2 bad input; 3 refused by the service (its error
 code and message on stderr); 4 the run ended stopped (``execute --wait``).
 """
@@ -148,7 +152,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
     setup_logging("INFO")
     try:
         return up(args.spec)
-    except LaunchError as exc:
+    except (LaunchError, DeploymentError) as exc:
         _say("flipper up", f"error: {exc}")
         return EXIT_BAD
 
@@ -191,7 +195,7 @@ def _cmd_execute(args: argparse.Namespace) -> int:
                 _say(prog, f"the run ended {last.state if last else 'unknown'}: {why}")
                 return EXIT_STOPPED
             return EXIT_OK
-    except (ClientError, RuntimeError) as exc:
+    except (ClientError, DeploymentError, RuntimeError) as exc:
         _say(prog, f"error: {exc}")
         return EXIT_FAIL
 
@@ -293,7 +297,7 @@ def _cmd_map_patch(args: argparse.Namespace) -> int:
                 sub.undeclare()
             _say(prog, "the mapper did not publish a new map: rejected (see its log)?")
             return EXIT_REFUSED
-    except (RuntimeError, MessageError) as exc:
+    except (DeploymentError, RuntimeError, MessageError) as exc:
         _say(prog, f"error: {exc}")
         return EXIT_FAIL
 

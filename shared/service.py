@@ -4,7 +4,9 @@
   ``--listen``, ``--mode``, ``--log-level``); :func:`deployment_from_args` merges them over the
   deployment file and the environment (``shared.deployment``).
 - :func:`zenoh_config` builds the session configuration: client mode behind the router by
-  default, multicast scouting off, the lease from the deployment.
+  default, multicast scouting off, the lease from the deployment, and with ``[security]
+  mode = "usrpwd"`` the session's identity and password (the router: its user dictionary and
+  the access-control policy; ``shared.security``).
 - :func:`run_service` opens the session (failing fast when the router is unreachable),
   runs the service's body, which declares the liveliness token ``<prefix>/alive/<name>``
   (``ctx.ready()``) once it can serve, until
@@ -16,6 +18,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import signal
@@ -29,8 +32,15 @@ from typing import Any
 
 import zenoh
 
-from shared.deployment import SERVICE_NAMES, DeploymentConfig, DeploymentError, load_deployment
+from shared.deployment import (
+    OPERATOR,
+    SERVICE_NAMES,
+    DeploymentConfig,
+    DeploymentError,
+    load_deployment,
+)
 from shared.keys import Keys
+from shared.security import usrpwd_settings
 
 __all__ = [
     "RateLimiter",
@@ -128,17 +138,32 @@ def zenoh_config(
     mode: str | None = None,
     connect: Sequence[str] | None = None,
     listen: Sequence[str] | None = None,
+    identity: str | None = None,
 ) -> zenoh.Config:
-    """A zenoh configuration for a service (or, with ``mode="router"``, the router)."""
+    """A zenoh configuration for a service (or, with ``mode="router"``, the router).
+
+    ``identity`` is who the session authenticates as under ``[security] mode = "usrpwd"``:
+    a service's name, ``"router"`` for the router; None: the router when ``mode`` is
+    ``"router"``, else the operator (``[security] identity``, default ``operator``).
+    Raises :class:`DeploymentError` when its credentials file is missing.
+    """
     z = cfg.zenoh
+    eff_mode = mode or z.mode
+    if identity is None:
+        identity = "router" if eff_mode == "router" else (cfg.security.identity or OPERATOR)
+    # only a router session holds the dictionary and the policy: on a client, the policy
+    # would judge its own link to the router (no username there: everything denied)
+    secure = usrpwd_settings(cfg, identity, router=eff_mode == "router")
     conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode or z.mode))
+    conf.insert_json5("mode", json.dumps(eff_mode))
     conf.insert_json5(
         "connect/endpoints", json.dumps(list(z.connect if connect is None else connect))
     )
     conf.insert_json5("listen/endpoints", json.dumps(list(z.listen if listen is None else listen)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(z.multicast_scouting))
     conf.insert_json5("transport/link/tx/lease", json.dumps(z.lease_ms))
+    for key, value in secure.items():
+        conf.insert_json5(key, json.dumps(value))
     for key, value in z.extra.items():
         conf.insert_json5(key.replace(".", "/"), json.dumps(value))
     return conf
@@ -149,7 +174,13 @@ def open_session(conf: zenoh.Config, what: str) -> zenoh.Session:
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:
-        raise RuntimeError(f"{what}: cannot open the zenoh session: {exc}") from None
+        user = json.loads(conf.get_json("transport/auth/usrpwd/user"))
+        hint = (
+            f" (the router is unreachable, or it refused the credentials of {user!r})"
+            if user
+            else ""
+        )
+        raise RuntimeError(f"{what}: cannot open the zenoh session: {exc}{hint}") from None
 
 
 @dataclass
@@ -171,6 +202,10 @@ class ServiceContext:
         launcher (or a test) that waits on the token finds the service able to answer.
         """
         if self.token is None:
+            # the set-up's objects will live as long as the service: move them out of the
+            # garbage collector's reach, so its pauses in the control loops stay short
+            gc.collect()
+            gc.freeze()
             self.token = self.session.liveliness().declare_token(self.keys.alive(self.name))
             self.log.info("ready")
 
@@ -198,6 +233,16 @@ def run_service(
         cfg = deployment_from_args(args, overrides)
         if check is not None:
             check(cfg)
+        if name == "router":
+            conf = zenoh_config(
+                cfg,
+                mode="router",
+                connect=cfg.zenoh.router_connect,
+                listen=cfg.zenoh.router_listen,
+                identity=name,
+            )
+        else:
+            conf = zenoh_config(cfg, identity=name)
     except (DeploymentError, ValueError, OSError) as exc:
         log.error("bad configuration: %s", exc)
         return EXIT_CONFIG
@@ -210,15 +255,6 @@ def run_service(
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
     keys = Keys(cfg.zenoh.prefix)
-    if name == "router":
-        conf = zenoh_config(
-            cfg,
-            mode="router",
-            connect=cfg.zenoh.router_connect,
-            listen=cfg.zenoh.router_listen,
-        )
-    else:
-        conf = zenoh_config(cfg)
     try:
         session = open_session(conf, f"flipper-{name}")
     except RuntimeError as exc:
@@ -226,7 +262,12 @@ def run_service(
         return EXIT_RUNTIME
     code = EXIT_OK
     try:
-        log.info("up (prefix %s, zid %s)", keys.prefix, session.info.zid())
+        log.info(
+            "up (prefix %s, zid %s%s)",
+            keys.prefix,
+            session.info.zid(),
+            f", {cfg.security.mode} as {name}" if cfg.security.mode != "none" else "",
+        )
         ctx = ServiceContext(name, cfg, keys, session, stop, log)
         try:
             body(ctx)

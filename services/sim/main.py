@@ -24,6 +24,7 @@ import argparse
 import collections
 import logging
 import math
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -46,6 +47,7 @@ from shared.service import LatestValue, ServiceContext, log_limited, main_of
 
 log = logging.getLogger("flipper.sim")
 
+SWITCH_INTERVAL = 0.0005  # s: Python's thread switch interval in the world (default 5 ms)
 MAX_STEP = 0.05  # s: the most world time one step integrates (a slower step lags real time)
 
 
@@ -128,6 +130,8 @@ def _body(ctx: ServiceContext) -> None:
     pub_mocap = ctx.session.declare_publisher(ctx.keys.sim_mocap, express=True)
     pub_joints = ctx.session.declare_publisher(ctx.keys.sim_joints_state, express=True)
     mocap = Mocap(sc.mocap_noise_position, sc.mocap_noise_angle, sc.mocap_latency, sc.seed)
+    # the clock thread must get the interpreter soon when the world thread is busy stepping
+    sys.setswitchinterval(SWITCH_INTERVAL)
     state = _Shared(world)
     natnet = _natnet_server(ctx.cfg) if sc.wire else None
     motors: MotorLink = BusMotors(robot, sc.wire_port) if sc.wire else ZenohMotors(commands)

@@ -1,0 +1,497 @@
+"""Authentication and access control of the Zenoh network (the ``[security]`` section).
+
+What is implemented now: **user/password** (zenoh ``usrpwd``). ``flipper security init DIR``
+makes one random password per identity (:data:`IDENTITIES`: the router, each service, and
+``operator`` for the operator's commands and tools), ``DIR/<identity>.password`` (mode 0600),
+and the router's dictionary ``DIR/users.txt`` (``user:password`` lines, 0600). With
+``[security] mode = "usrpwd"`` and ``credentials = DIR``:
+
+- each service authenticates as its own name (``transport/auth/usrpwd/user``/``password``),
+  the operator sessions (``shared.client.client_session``: the ``flipper`` commands, the
+  launcher, the demo) as ``operator`` (``[security] identity`` overrides it);
+- the router checks every session against ``users.txt``: no credentials, an unknown user or
+  a wrong password are refused at open (client mode fails fast, ``zenoh.ZError``);
+- the router enforces :func:`access_control`: ``default_permission: "deny"``, one subject
+  per identity (by username), and rules that allow exactly what each service does on the
+  keys of the contract (:func:`policy_table`; ``python -m shared.security`` prints it as a
+  table). A denied message raises nothing at its sender: it is
+  dropped at the router, so the receiver never sees it.
+
+Defaults: a deployment's ``[security] mode`` stays ``"none"`` (an open network, as before)
+until it is set; the authentication to set is user/password, the default and for now the
+only one, because it needs nothing but the Python package and one file per host (two on the
+router's), no certificate lifetimes to manage, works over any link, and gives every session
+the name the access-control policy needs. Its limits, which **mutual TLS** (the later step: a
+small CA made by a ``flipper`` sub-command, one certificate per identity, ``tls/`` endpoints
+with ``enable_mtls``, ACL subjects by ``cert_common_names``) removes:
+
+- the link is not encrypted: anyone on the network path can read, and tamper with, every
+  message of an authenticated session;
+- authentication is one-way: the router checks the client, the client does not check the
+  router. Measured here: two routers linked with usrpwd see each other's identity only on
+  the listening side; the connecting router's access control finds no subject for the link
+  and denies everything on it. So ``router_connect`` (two routers) is refused under usrpwd:
+  connect the base station's services as clients to the robot's router instead, or wait
+  for mTLS, where both ends present a certificate.
+
+The policy (``prefix`` ``P``, every key below is ``P/<key>``; see :func:`policy_table`):
+
+- everyone authenticated (every identity with a policy) *reads*: subscribes to every data
+  key of the contract, queries ``plan``, ``map/elevation`` and ``map/inflated``, and reads
+  liveliness (``alive/*``: subscriber and get);
+- only the follower puts ``servo/command`` and ``follower/status``, only the servo driver
+  ``servo/state``, only the tracker bridge ``tracker/pose``, only the mapper publishes and
+  answers ``map/elevation`` and ``map/inflated``, only the planner answers ``plan``, only
+  the follower answers ``follower/execute``;
+- only the operator puts ``map/patch``, queries ``follower/execute``, and puts
+  ``follower/stop`` (the follower may stop itself);
+- each service declares only its own liveliness token ``alive/<name>``; the operator none;
+- the ``router`` identity reads only: the router's own session is in-process (no link, so
+  no check); its password is for router-to-router links, refused under usrpwd (above);
+- the ``sim/**`` keys (and the ``sim`` identity) exist only in a simulated deployment
+  (:func:`is_simulated`): the sim puts ``sim/mocap`` and ``sim/joints/state``, the servo
+  driver ``sim/joints/command``;
+- nothing else: no ``delete``, no key outside the contract, no admin space.
+
+How each grant maps onto zenoh's ACL (checked on zenoh 1.10.2): a put needs ``put`` ingress
+on the publisher's link and ``put`` egress on the subscriber's; a declared publisher also
+needs ``declare_subscriber`` egress (the router tells it who subscribes: without it the
+publisher sees no match and sends nothing); a subscriber ``declare_subscriber`` ingress; a
+query needs ``query`` ingress and ``reply`` egress on the querier's link, ``query`` egress and
+``reply`` ingress on the queryable's (``reply_err`` is a ``reply`` too), which also needs
+``declare_queryable`` ingress; a token ``liveliness_token`` ingress; reading liveliness
+``declare_liveliness_subscriber``/``liveliness_query`` ingress and ``liveliness_token``
+egress. Key expressions match by inclusion: a rule for ``P/servo/command`` does not allow a
+subscriber on ``P/servo/**``, so every entity here uses the exact keys.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import secrets
+import stat
+import sys
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from shared.deployment import (
+    IDENTITIES,
+    OPERATOR,
+    DeploymentError,
+    is_simulated,
+    load_deployment,
+)
+from shared.keys import Keys
+
+if TYPE_CHECKING:
+    from shared.deployment import DeploymentConfig
+
+__all__ = [
+    "IDENTITIES",
+    "OPERATOR",
+    "Grant",
+    "SERVICE_USE",
+    "access_control",
+    "add_security_command",
+    "deployment_lines",
+    "init_credentials",
+    "is_simulated",
+    "password_file",
+    "policy_table",
+    "read_password",
+    "security_env",
+    "usrpwd_settings",
+    "users_file",
+]
+
+# Zenoh 1.10's ACL message kinds (its config rejects any other name).
+MESSAGES = (
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "declare_queryable",
+    "reply",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+)
+
+# key suffixes of the contract (shared.keys, docs/wire-contract.md)
+DATA_KEYS = (
+    "map/elevation",
+    "map/inflated",
+    "map/patch",
+    "tracker/pose",
+    "servo/command",
+    "servo/state",
+    "follower/stop",
+    "follower/status",
+)
+SIM_KEYS = ("sim/mocap", "sim/joints/command", "sim/joints/state")
+READ_QUERY_KEYS = ("plan", "map/elevation", "map/inflated")
+
+
+@dataclass(frozen=True)
+class Use:
+    """What one identity's code does on the wire (key suffixes), read from its main.py."""
+
+    puts: tuple[str, ...] = ()
+    subscribes: tuple[str, ...] = ()
+    queries: tuple[str, ...] = ()
+    answers: tuple[str, ...] = ()
+    token: bool = True
+    reads_liveliness: bool = False
+    sim_puts: tuple[str, ...] = ()
+    sim_subscribes: tuple[str, ...] = ()
+
+
+# What every identity does, from services/*/main.py (and backends.py), shared/client.py,
+# shared/operator_cli.py, shared/launcher.py and shared/demo.py. The policy is derived from
+# it: the puts, answers, queries beyond the read keys (the operator's follower/execute) and
+# the token are the identity's own; subscribing, querying the read keys and reading
+# liveliness are everyone's (``any authenticated identity may read state and query
+# plans``), so those entries only have to stay within them (tests check it).
+SERVICE_USE: dict[str, Use] = {
+    # its own session is in-process (no link, no ACL check); the name is for router links
+    "router": Use(),
+    "mapper": Use(
+        puts=("map/elevation", "map/inflated"),
+        answers=("map/elevation", "map/inflated"),
+        subscribes=("map/patch",),
+    ),
+    "planner": Use(answers=("plan",), subscribes=("map/inflated",), queries=("map/inflated",)),
+    "tracker_bridge": Use(puts=("tracker/pose",), sim_subscribes=("sim/mocap",)),
+    "follower": Use(
+        # follower/stop: the follower may stop itself (the contract); it does not today
+        puts=("servo/command", "follower/status", "follower/stop"),
+        subscribes=("tracker/pose", "servo/state", "follower/stop"),
+        queries=("plan", "map/elevation"),
+        answers=("follower/execute",),
+    ),
+    "servo_driver": Use(
+        puts=("servo/state",),
+        subscribes=("servo/command",),
+        sim_puts=("sim/joints/command",),
+        sim_subscribes=("sim/joints/state",),
+    ),
+    "sim": Use(sim_puts=("sim/mocap", "sim/joints/state"), sim_subscribes=("sim/joints/command",)),
+    # flipper execute/stop/status/map patch, the launcher (liveliness), flipper demo's
+    # recorder (tracker/pose, servo/command, servo/state, follower/status)
+    OPERATOR: Use(
+        puts=("map/patch", "follower/stop"),
+        subscribes=(
+            "follower/status",
+            "map/elevation",
+            "tracker/pose",
+            "servo/command",
+            "servo/state",
+        ),
+        queries=("plan", "map/elevation", "follower/execute"),
+        token=False,
+        reads_liveliness=True,
+    ),
+}
+SIM_ONLY_IDENTITIES = ("sim",)
+
+
+@dataclass(frozen=True)
+class Grant:
+    """Some messages allowed on some keys in some directions: one ACL rule."""
+
+    id: str
+    messages: tuple[str, ...]
+    flows: tuple[str, ...]
+    keys: tuple[str, ...]
+
+    def rule(self) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "messages": list(self.messages),
+            "flows": list(self.flows),
+            "permission": "allow",
+            "key_exprs": list(self.keys),
+        }
+
+
+@dataclass
+class _Grants:
+    grants: list[Grant] = field(default_factory=list)
+
+    def add(self, gid: str, messages: Sequence[str], flow: str, keys: Iterable[str]) -> None:
+        ks = tuple(dict.fromkeys(keys))
+        if ks:
+            self.grants.append(Grant(gid, tuple(messages), (flow,), ks))
+
+
+def _identities(simulated: bool) -> tuple[str, ...]:
+    return tuple(i for i in IDENTITIES if simulated or i not in SIM_ONLY_IDENTITIES)
+
+
+def policy_table(prefix: str, simulated: bool) -> dict[str, list[Grant]]:
+    """Every identity's grants (full key expressions). ``"*"``: the grants of everyone.
+
+    Identities without a policy (the ``sim`` outside simulation) are not in the table, and
+    so denied everything by the default.
+    """
+    k = Keys(prefix)
+
+    def full(suffixes: Iterable[str]) -> list[str]:
+        return [f"{k.prefix}/{s}" for s in suffixes]
+
+    data = full(DATA_KEYS + (SIM_KEYS if simulated else ()))
+    alive = [k.alive_all]
+    read = _Grants()
+    read.add("read:subscribe", ["declare_subscriber"], "ingress", data)
+    read.add("read:samples", ["put"], "egress", data)
+    read.add("read:query", ["query"], "ingress", full(READ_QUERY_KEYS))
+    read.add("read:replies", ["reply"], "egress", full(READ_QUERY_KEYS))
+    read.add("read:queryables", ["declare_queryable"], "egress", full(READ_QUERY_KEYS))
+    read.add(
+        "read:liveliness",
+        ["declare_liveliness_subscriber", "liveliness_query"],
+        "ingress",
+        alive,
+    )
+    read.add("read:tokens", ["liveliness_token"], "egress", alive)
+    table: dict[str, list[Grant]] = {"*": read.grants}
+    for ident in _identities(simulated):
+        use = SERVICE_USE[ident]
+        g = _Grants()
+        puts = full(use.puts + (use.sim_puts if simulated else ()))
+        g.add(f"{ident}:put", ["put"], "ingress", puts)
+        g.add(f"{ident}:put-matching", ["declare_subscriber"], "egress", puts)
+        answers = full(use.answers)
+        g.add(f"{ident}:answer-declare", ["declare_queryable"], "ingress", answers)
+        g.add(f"{ident}:answer-queries", ["query"], "egress", answers)
+        g.add(f"{ident}:answer-reply", ["reply"], "ingress", answers)
+        # queries beyond the read keys are the identity's own (the operator's execute)
+        asks = full(q for q in use.queries if q not in READ_QUERY_KEYS)
+        g.add(f"{ident}:ask", ["query"], "ingress", asks)
+        g.add(f"{ident}:ask-replies", ["reply"], "egress", asks)
+        g.add(f"{ident}:ask-matching", ["declare_queryable"], "egress", asks)
+        if use.token:
+            g.add(f"{ident}:token", ["liveliness_token"], "ingress", [k.alive(ident)])
+        table[ident] = g.grants
+    return table
+
+
+def access_control(prefix: str, simulated: bool) -> dict[str, Any]:
+    """The router's ``access_control`` configuration (zenoh 1.x JSON), default deny."""
+    table = policy_table(prefix, simulated)
+    everyone = [i for i in table if i != "*"]
+    rules = [g.rule() for grants in table.values() for g in grants]
+    subjects = [{"id": i, "usernames": [i]} for i in everyone]
+    policies = [{"rules": [g.id for g in table["*"]], "subjects": everyone}]
+    # zenoh refuses a policy with an empty rule list
+    policies += [{"rules": [g.id for g in table[i]], "subjects": [i]} for i in everyone if table[i]]
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# credentials
+
+
+def password_file(credentials: str | Path, identity: str) -> Path:
+    return Path(credentials) / f"{identity}.password"
+
+
+def users_file(credentials: str | Path) -> Path:
+    return Path(credentials) / "users.txt"
+
+
+def _private_file(path: Path, what: str) -> Path:
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise DeploymentError(
+            f"security: {what} {path} does not exist (flipper security init makes it)"
+        ) from None
+    if not stat.S_ISREG(st.st_mode):
+        raise DeploymentError(f"security: {what} {path} is not a file")
+    if st.st_mode & 0o077:
+        raise DeploymentError(
+            f"security: {what} {path} is readable by others (mode {stat.S_IMODE(st.st_mode):o});"
+            f" chmod 600 it"
+        )
+    return path
+
+
+def read_password(credentials: str | Path, identity: str) -> str:
+    """The password of ``identity``; :class:`DeploymentError` naming a missing file."""
+    path = _private_file(password_file(credentials, identity), f"the password of {identity!r}")
+    try:
+        pw = path.read_text(encoding="utf-8").strip()
+    except OSError as exc:
+        raise DeploymentError(f"security: cannot read {path}: {exc}") from None
+    if not pw:
+        raise DeploymentError(f"security: {path} is empty")
+    return pw
+
+
+def usrpwd_settings(cfg: DeploymentConfig, identity: str, *, router: bool) -> dict[str, Any]:
+    """The zenoh configuration entries (``/`` paths -> values) of ``[security]`` for a session
+    of ``identity`` (the router: its dictionary and the access-control policy). Empty for
+    ``mode = "none"``. :class:`DeploymentError` for a missing credentials file."""
+    sec = cfg.security
+    if sec.mode == "none":
+        return {}
+    if identity not in IDENTITIES:
+        raise DeploymentError(f"security: unknown identity {identity!r}")
+    assert sec.credentials is not None  # validated with the deployment
+    out: dict[str, Any] = {}
+    if router:
+        users = _private_file(users_file(sec.credentials), "the router's user dictionary")
+        out["transport/auth/usrpwd/dictionary_file"] = str(users.resolve())
+        out["access_control"] = access_control(cfg.zenoh.prefix, is_simulated(cfg))
+    out["transport/auth/usrpwd/user"] = identity
+    out["transport/auth/usrpwd/password"] = read_password(sec.credentials, identity)
+    return out
+
+
+def _write_private(path: Path, text: str) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    try:
+        os.fchmod(fd, 0o600)
+        os.write(fd, text.encode("utf-8"))
+    finally:
+        os.close(fd)
+
+
+def init_credentials(
+    directory: str | Path, identities: Sequence[str] = IDENTITIES, *, force: bool = False
+) -> list[Path]:
+    """Make ``directory`` (0700) with a random password per identity and ``users.txt``.
+
+    Existing credentials are never overwritten unless ``force``. Returns the files written.
+    """
+    d = Path(directory)
+    files = [password_file(d, i) for i in identities] + [users_file(d)]
+    existing = [f for f in files if f.exists()]
+    if existing and not force:
+        raise FileExistsError(
+            f"{d} already has credentials ({', '.join(f.name for f in existing)}); "
+            f"--force replaces them all"
+        )
+    d.mkdir(mode=0o700, parents=True, exist_ok=True)
+    os.chmod(d, 0o700)
+    for f in existing:
+        f.unlink()
+    passwords = {i: secrets.token_urlsafe(24) for i in identities}  # no ':' in it
+    for ident, pw in passwords.items():
+        _write_private(password_file(d, ident), pw + "\n")
+    _write_private(users_file(d), "".join(f"{i}:{pw}\n" for i, pw in passwords.items()))
+    return files
+
+
+def deployment_lines(directory: str | Path) -> str:
+    """The ``[security]`` section to add to a deployment file for ``directory``."""
+    return (
+        f'[security]\nmode = "usrpwd"\ncredentials = {json.dumps(str(Path(directory).resolve()))}\n'
+    )
+
+
+def security_env(directory: str | Path) -> dict[str, str]:
+    """The environment (``FLIPPER_SECURITY__*``) that turns usrpwd on with ``directory``."""
+    return {
+        "FLIPPER_SECURITY__MODE": "usrpwd",
+        "FLIPPER_SECURITY__CREDENTIALS": str(Path(directory).resolve()),
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# flipper security init
+
+
+def _cmd_init(args: argparse.Namespace) -> int:
+    prog = "flipper security init"
+    cfg = None
+    try:
+        if args.config is not None:
+            # the file may already name DIR (not made yet): check everything but that
+            cfg = load_deployment(args.config, overrides={"security.mode": "none"}, environ={})
+    except DeploymentError as exc:
+        sys.stderr.write(f"{prog}: error: {exc}\n")
+        return 2
+    try:
+        files = init_credentials(args.dir, force=args.force)
+    except (FileExistsError, OSError) as exc:
+        sys.stderr.write(f"{prog}: error: {exc}\n")
+        return 2
+    d = Path(args.dir).resolve()
+    out = sys.stdout
+    out.write(f"{prog}: wrote {len(files)} files in {d} (mode 0600):\n")
+    for f in files:
+        out.write(f"  {f.name}\n")
+    target = f"the deployment file {args.config}" if args.config else "the deployment file"
+    out.write(f"\nAdd to {target} (or set FLIPPER_SECURITY__MODE / __CREDENTIALS):\n\n")
+    out.write(deployment_lines(d))
+    if cfg is not None:
+        sim = is_simulated(cfg)
+        out.write(
+            f"\nPolicy for prefix {cfg.zenoh.prefix!r}, "
+            f"{'simulated (sim/** keys allowed)' if sim else 'not simulated (no sim/** keys)'}"
+            ".\n"
+        )
+        if cfg.zenoh.router_connect:
+            out.write(
+                "warning: this deployment links routers (router_connect): usrpwd cannot "
+                "authenticate a router link both ways; connect every service to one router\n"
+            )
+    out.write(
+        "\nEach host needs its own identity's file (the router: users.txt and "
+        "router.password; the operator's machine: operator.password); keep them 0600.\n"
+    )
+    return 0
+
+
+def add_security_command(sub: Any) -> None:
+    """Add ``security init`` to the ``flipper`` sub-command parser."""
+    p = sub.add_parser("security", help="credentials of the Zenoh network (usrpwd)")
+    ssub = p.add_subparsers(dest="security_command", metavar="SECCOMMAND", required=True)
+    q = ssub.add_parser(
+        "init",
+        help="make a credentials directory: one password per identity, the router's users.txt",
+    )
+    q.add_argument("dir", metavar="DIR", help="the credentials directory (created, 0700)")
+    q.add_argument("--config", metavar="FILE", help="the deployment it is for (checked)")
+    q.add_argument("--force", action="store_true", help="replace existing credentials")
+    q.set_defaults(func=_cmd_init)
+
+
+def policy_markdown(prefix: str = "flipper", simulated: bool = True) -> str:
+    """The policy as a markdown table (identity, messages, flow, keys)."""
+    lines = ["| identity | messages | flow | keys |", "|---|---|---|---|"]
+    for ident, grants in policy_table(prefix, simulated).items():
+        who = "everyone" if ident == "*" else ident
+        for g in grants:
+            keys = ", ".join(f"`{x}`" for x in g.keys)
+            lines.append(f"| {who} | {', '.join(g.messages)} | {g.flows[0]} | {keys} |")
+    return "\n".join(lines) + "\n"
+
+
+def _main(argv: Sequence[str] | None = None) -> int:  # pragma: no cover - a doc helper
+    p = argparse.ArgumentParser(description="print the access-control policy")
+    p.add_argument("--prefix", default="flipper")
+    p.add_argument("--not-simulated", action="store_true")
+    p.add_argument("--json", action="store_true")
+    a = p.parse_args(argv)
+    if a.json:
+        sys.stdout.write(json.dumps(access_control(a.prefix, not a.not_simulated), indent=2))
+    else:
+        sys.stdout.write(policy_markdown(a.prefix, not a.not_simulated))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(_main())
