@@ -4,13 +4,10 @@
   (``[security] mode = "usrpwd"``) as ``operator`` (or ``[security] identity``).
 - :func:`plan`: one ``plan`` query -> the plan reply or the error reply (never silence: no
   reply at all becomes a :class:`ClientError`).
-- :func:`execute`, :func:`stop`, :func:`wait_alive`.
+- :func:`execute`, :func:`stop`.
 """
 
 from __future__ import annotations
-
-import time
-from collections.abc import Iterable
 
 import zenoh
 
@@ -28,7 +25,7 @@ from shared.messages import (
 )
 from shared.service import open_session, zenoh_config
 
-__all__ = ["ClientError", "client_session", "execute", "plan", "query", "stop", "wait_alive"]
+__all__ = ["ClientError", "client_session", "execute", "plan", "query", "stop"]
 
 
 class ClientError(RuntimeError):
@@ -91,20 +88,3 @@ def stop(session: zenoh.Session, keys: Keys, reason: str = "operator") -> None:
         encode(StopRequest(reason=reason)),
         congestion_control=zenoh.CongestionControl.BLOCK,
     )
-
-
-def wait_alive(
-    session: zenoh.Session, keys: Keys, names: Iterable[str], timeout: float
-) -> set[str]:
-    """Wait until every service in ``names`` has its liveliness token; the missing ones."""
-    want = set(names)
-    deadline = time.monotonic() + timeout
-    while True:
-        seen = set()
-        for reply in session.liveliness().get(keys.alive_all, timeout=1.0):
-            if reply.ok is not None:
-                seen.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
-        missing = want - seen
-        if not missing or time.monotonic() >= deadline:
-            return missing
-        time.sleep(0.05)

@@ -275,10 +275,6 @@ class DeploymentConfig(_Section):
     sim: SimConfig = SimConfig()
 
     @model_validator(mode="after")
-    def _same_robot_hint(self) -> DeploymentConfig:
-        return self
-
-    @model_validator(mode="after")
     def _secure_topology(self) -> DeploymentConfig:
         if self.security.mode == "none":
             return self

@@ -25,7 +25,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Protocol
@@ -298,7 +298,3 @@ def resolve_command(name: str) -> str:
     if beside.is_file() and os.access(beside, os.X_OK):
         return str(beside)
     return name
-
-
-def commands_of(spec: LaunchSpec) -> Sequence[str]:
-    return [s.command[0] for s in spec.services]

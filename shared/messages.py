@@ -105,21 +105,32 @@ def _finite_list(v: list[float], n: int, what: str) -> list[float]:
 # maps
 
 
-def _check_heights(heights: bytes, shape: tuple[int, int]) -> None:
-    """ValueError unless ``heights`` holds float32 values for a positive ``shape``."""
-    rows, cols = shape
-    if rows < 1 or cols < 1:
-        raise ValueError(f"shape {shape} must be positive")
-    if len(heights) != 4 * rows * cols:
-        raise ValueError(f"heights has {len(heights)} bytes, shape {shape} needs {4 * rows * cols}")
+class _HeightsMessage(Message):
+    """A grid of heights (float32 little-endian, row-major) and its shape; NaN = unknown."""
+
+    heights: bytes = Field(description="float32 little-endian, row-major; NaN = unknown")
+    shape: tuple[int, int] = Field(description="[rows, cols]")
+
+    @model_validator(mode="after")
+    def _sizes(self) -> _HeightsMessage:
+        rows, cols = self.shape
+        if rows < 1 or cols < 1:
+            raise ValueError(f"shape {self.shape} must be positive")
+        if len(self.heights) != 4 * rows * cols:
+            raise ValueError(
+                f"heights has {len(self.heights)} bytes, shape {self.shape} needs {4 * rows * cols}"
+            )
+        return self
+
+    def array(self) -> NDArray[np.float64]:
+        """The heights as a (rows, cols) float64 array."""
+        return np.frombuffer(self.heights, dtype="<f4").reshape(self.shape).astype(np.float64)
 
 
-class MapMessage(Message):
+class MapMessage(_HeightsMessage):
     """``map/elevation``: the whole elevation map (rows = y, cols = x)."""
 
     SCHEMA: ClassVar[str] = "flipper.map/1"
-    heights: bytes = Field(description="float32 little-endian, row-major; NaN = unknown")
-    shape: tuple[int, int] = Field(description="[rows, cols]")
     layout: Literal["rows=y,cols=x"] = "rows=y,cols=x"
     resolution: float = Field(gt=0, description="m per cell")
     origin: tuple[float, float] = Field(description="[x, y] of the centre of cell (0, 0), m")
@@ -127,15 +138,6 @@ class MapMessage(Message):
     seq: int = Field(ge=0, description="one counter for both maps, +1 on every change")
     source: str = Field("", description="where the map came from")
     sha256: str = Field("", description="the elevation map's identity (docs/plan-format.md)")
-
-    @model_validator(mode="after")
-    def _sizes(self) -> MapMessage:
-        _check_heights(self.heights, self.shape)
-        return self
-
-    def array(self) -> NDArray[np.float64]:
-        """The heights as a (rows, cols) float64 array."""
-        return np.frombuffer(self.heights, dtype="<f4").reshape(self.shape).astype(np.float64)
 
 
 class InflatedMapMessage(MapMessage):
@@ -145,21 +147,11 @@ class InflatedMapMessage(MapMessage):
     radius: float = Field(gt=0, description="the radius the map was inflated by (m)")
 
 
-class MapPatch(Message):
+class MapPatch(_HeightsMessage):
     """``map/patch``: new heights for a sub-rectangle on the map's grid (NaN: unknown)."""
 
     SCHEMA: ClassVar[str] = "flipper.map_patch/1"
-    heights: bytes = Field(description="float32 little-endian, row-major")
-    shape: tuple[int, int] = Field(description="[rows, cols] of the patch")
     origin: tuple[float, float] = Field(description="[x, y] of the centre of its cell (0, 0)")
-
-    @model_validator(mode="after")
-    def _sizes(self) -> MapPatch:
-        _check_heights(self.heights, self.shape)
-        return self
-
-    def array(self) -> NDArray[np.float64]:
-        return np.frombuffer(self.heights, dtype="<f4").reshape(self.shape).astype(np.float64)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -22,12 +22,10 @@ import gc
 import json
 import logging
 import signal
-import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -305,15 +303,6 @@ def main_of(
         return run_service(name, args, body, overrides=over, check=check)
 
     return main
-
-
-def exit_with(code: int) -> None:
-    sys.exit(code)
-
-
-def ensure_file(path: str | None, what: str) -> None:
-    if path is not None and not Path(path).is_file():
-        raise ValueError(f"{what} {path!r} is not a file")
 
 
 # ---------------------------------------------------------------------------------------------
