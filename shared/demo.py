@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from shared.codec import MessageError, decode
+from shared.host_stalls import HostStallWatch, Stall, stalls_overlapping
 from shared.keys import Keys
 from shared.messages import (
     ErrorReply,
@@ -43,6 +44,8 @@ log = logging.getLogger("flipper.demo")
 
 DEFAULT_SCENARIO = "step:angle=20"
 DEFAULT_OUT = Path("out/run")
+TIMEOUT_STOPS = ("pose_stale", "servo_stale")  # stop reasons a host freeze can cause
+HOST_STALL_LOOKBACK = 0.25  # s before the stop's status in which a host stall explains it
 
 
 def free_port() -> int:
@@ -190,7 +193,10 @@ def run_demo(
     spec, cfg_path = load_spec(None)
     out.mkdir(parents=True, exist_ok=True)
     t_begin = time.monotonic()
-    with Launcher(spec, cfg_path, env=env, log_dir=out / "logs", out=_ServiceLog()) as launcher:
+    with (
+        HostStallWatch() as host,
+        Launcher(spec, cfg_path, env=env, log_dir=out / "logs", out=_ServiceLog()) as launcher,
+    ):
         cfg = launcher.cfg
         keys = Keys(cfg.zenoh.prefix)
         log.info("all services up in %.1f s (router on port %d)", time.monotonic() - t_begin, port)
@@ -221,7 +227,16 @@ def run_demo(
                 recorder.close()
             dead = launcher.dead()
             run_log = recorder.run_log()
+            t0 = recorder.t0
+        stalls = [s for s in host.stalls() if s.end >= t0]
     robot = load_robot(cfg.follower.robot)
+    blamed = host_stalls_at_stop(run_log, t0, stalls)
+    if blamed:
+        log.warning(
+            "the run stopped on a timeout while the host froze (every process stalled: %s); "
+            "the follower stopped the robot as it must",
+            ", ".join(f"{1e3 * s.duration:.0f} ms at {s.start - t0:.2f} s" for s in blamed),
+        )
     summary = write_run_report(
         doc,
         run_log,
@@ -234,9 +249,67 @@ def run_demo(
             "planning_time": reply.planning_time,
             "services_died": [f"{n} (exit {c})" for n, c in dead],
             "final_status": last.model_dump(mode="json", by_alias=True) if last else None,
+            "host_stalls": [[s.start - t0, s.duration] for s in stalls],
+            "stopped_by_host_stall": bool(blamed),
         },
         save_log=True,
     )
+    return summary
+
+
+def host_stalls_at_stop(run_log: Any, t0: float, stalls: list[Stall]) -> list[Stall]:
+    """The host stalls that explain the run's stop, or [] when none does.
+
+    The run must have stopped (its first ``stopped`` status, at ``run_log.status_t`` s after
+    ``t0`` on the monotonic clock) for a timeout (``TIMEOUT_STOPS``), and a stall must overlap
+    the ``HOST_STALL_LOOKBACK`` s before that status arrived.
+    """
+    for t, state, reason in zip(
+        run_log.status_t, run_log.status_state, run_log.status_reason, strict=True
+    ):
+        if state != "stopped":
+            continue
+        if not reason or not reason.startswith(TIMEOUT_STOPS):
+            return []
+        t_stop = t0 + float(t)
+        return stalls_overlapping(stalls, t_stop - HOST_STALL_LOOKBACK, t_stop)
+    return []
+
+
+def run_demo_retrying(
+    scenario: str, out: Path, *, host_stall_retries: int = 1, **kwargs: Any
+) -> dict[str, Any]:
+    """:func:`run_demo`, run again (up to ``host_stall_retries`` times) when a run stopped
+    because the host froze (``stopped_by_host_stall``). Nothing is lost: each earlier attempt's
+    report is moved into ``out/attempt-<n>/`` and listed in the final summary's
+    ``earlier_attempts``."""
+    import shutil
+
+    if host_stall_retries < 0:
+        raise ValueError(f"host_stall_retries must be >= 0, not {host_stall_retries}")
+    earlier: list[dict[str, Any]] = []
+    for attempt in range(1, host_stall_retries + 2):
+        summary = run_demo(scenario, out, **kwargs)
+        if not summary.get("stopped_by_host_stall") or attempt > host_stall_retries:
+            break
+        keep = out / f"attempt-{attempt}"
+        keep.mkdir()
+        for item in list(out.iterdir()):
+            if not item.name.startswith("attempt-"):
+                shutil.move(str(item), str(keep / item.name))
+        earlier.append(
+            {
+                "report": keep.name,
+                "stop_reasons": summary["stop_reasons"],
+                "host_stalls": summary["host_stalls"],
+            }
+        )
+        log.warning("attempt %d stopped by a host freeze (report kept in %s); again", attempt, keep)
+    if earlier:
+        summary["earlier_attempts"] = earlier
+        from shared.plan_io import write_json_atomic
+
+        write_json_atomic(out / "summary.json", summary)
     return summary
 
 
@@ -267,9 +340,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         sys.stdout.write(f"flipper demo: replay report in {out} ({summary['poses']} poses)\n")
         return 0
     try:
-        summary = run_demo(
+        summary = run_demo_retrying(
             args.scenario,
             out,
+            host_stall_retries=args.host_stall_retries,
             start=tuple(args.start),
             goal=tuple(args.goal),
             step=args.step,
@@ -280,6 +354,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         sys.stderr.write(f"flipper demo: {exc}\n")
         return 1
     verdict = "SUCCESS" if summary.get("success") else "FAILED"
+    for a in summary.get("earlier_attempts", []):
+        sys.stdout.write(
+            f"flipper demo: an earlier attempt stopped ({', '.join(a['stop_reasons'])}) while "
+            f"the host froze; its report is in {out / a['report']}/\n"
+        )
+    if summary.get("stopped_by_host_stall"):
+        verdict += " (the host froze: every process stalled for tens of ms)"
     sys.stdout.write(
         f"flipper demo: {verdict}: final position error "
         f"{_mm(summary.get('final_position_error'))}, max lateral error "
@@ -288,6 +369,16 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         f"(summary.json, position.png, orientation.png, flippers.png, tracks.png, plan.png)\n"
     )
     return 0 if summary.get("success") else 4
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, not {n}")
+    return n
 
 
 def _mm(v: Any) -> str:
@@ -314,5 +405,14 @@ def add_demo_command(sub: Any) -> None:
         action="store_true",
         help="the simulated world speaks the real protocols (an emulated Dynamixel bus, a "
         "NatNet server) and the production servo driver and tracker bridge use them",
+    )
+    p.add_argument(
+        "--host-stall-retries",
+        type=_non_negative_int,
+        default=1,
+        metavar="N",
+        help="run again, at most N times, when a run stopped because the whole host froze "
+        "(measured by an independent witness process; earlier reports kept in "
+        "OUT/attempt-<n>/; default %(default)s)",
     )
     p.set_defaults(func=_cmd_demo)

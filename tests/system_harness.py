@@ -6,21 +6,27 @@ on messages arriving, or on conditions polled with a deadline.
 
 from __future__ import annotations
 
+import functools
 import io
 import threading
 import time
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
+import pytest
 import zenoh
 
 from shared.client import client_session
-from shared.demo import free_port, local_env
+from shared.codec import decode
+from shared.demo import HOST_STALL_LOOKBACK, TIMEOUT_STOPS, free_port, local_env
 from shared.deployment import load_deployment
+from shared.host_stalls import HostStallWatch, stalls_overlapping
 from shared.keys import Keys
 from shared.launcher import Launcher, LaunchSpec, ServiceSpec
+from shared.messages import FollowerStatus
 
 COMMANDS = {
     "router": "flipper-router",
@@ -53,7 +59,15 @@ class Output(io.StringIO):
 class Stack:
     """A running set of services and a client session to them."""
 
-    def __init__(self, launcher: Launcher, session: zenoh.Session, output: Output, port: int):
+    def __init__(
+        self,
+        launcher: Launcher,
+        session: zenoh.Session,
+        output: Output,
+        port: int,
+        host: HostStallWatch,
+    ):
+        self.host = host
         self.launcher = launcher
         self.session = session
         self.output = output
@@ -91,18 +105,73 @@ def stack(
         ready_timeout=60.0,
     )
     out = Output()
-    launcher = Launcher(spec, None, env=full_env, out=out, log_dir=log_dir)
-    try:
-        launcher.start()
-    except BaseException:
-        print(out.text())
-        raise
-    cfg = load_deployment(None, environ=launcher.env)
-    try:
-        with client_session(cfg) as session:
-            yield Stack(launcher, session, out, port)
-    finally:
-        launcher.stop()
+    with HostStallWatch() as host:
+        launcher = Launcher(spec, None, env=full_env, out=out, log_dir=log_dir)
+        try:
+            launcher.start()
+        except BaseException:
+            print(out.text())
+            raise
+        cfg = load_deployment(None, environ=launcher.env)
+        try:
+            with client_session(cfg) as session:
+                yield Stack(launcher, session, out, port, host)
+        finally:
+            launcher.stop()
+
+
+class HostFreezeError(Exception):
+    """A run stopped on a timeout while the whole host froze (``shared.host_stalls``): the
+    follower did what it must, and the run says nothing about the closed loop."""
+
+
+def assert_run_done(st: Stack, items: list[tuple[float, bytes]], run_id: str | None = None) -> None:
+    """The run (``run_id``, or any) ended ``done`` in these follower/status samples;
+    HostFreezeError when it stopped on a timeout just after a host stall."""
+    for t, data in items:
+        s = decode(data, FollowerStatus)
+        if (run_id is not None and s.run_id != run_id) or s.state not in ("done", "stopped"):
+            continue
+        if s.state == "done":
+            return
+        raise_if_host_froze(st, t, s)
+        raise AssertionError(f"run {s.run_id} stopped: {s.reason}")
+    raise AssertionError(f"run {run_id or ''} has not ended in {len(items)} status samples")
+
+
+def raise_if_host_froze(st: Stack, t: float, s: FollowerStatus) -> None:
+    """HostFreezeError when status ``s``, received at ``t`` (monotonic), is a stop on a
+    timeout within ``HOST_STALL_LOOKBACK`` s after a host stall."""
+    if s.state == "stopped" and s.reason and s.reason.startswith(TIMEOUT_STOPS):
+        blamed = stalls_overlapping(st.host.stalls(), t - HOST_STALL_LOOKBACK, t)
+        if blamed:
+            raise HostFreezeError(
+                f"run {s.run_id} stopped ({s.reason}) while the host froze: {blamed}"
+            )
+
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def rerun_if_host_froze(test: F) -> F:
+    """Run the test again (once; with ``tmp_path`` a fresh sub-folder) when it raised
+    :class:`HostFreezeError`; a second freeze fails it."""
+
+    @functools.wraps(test)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return test(*args, **kwargs)
+        except HostFreezeError as exc:
+            warnings.warn(f"{test.__name__}: {exc}; running it again", stacklevel=1)
+        if isinstance(kwargs.get("tmp_path"), Path):
+            kwargs["tmp_path"] = kwargs["tmp_path"] / "rerun"
+            kwargs["tmp_path"].mkdir()
+        try:
+            return test(*args, **kwargs)
+        except HostFreezeError as exc:
+            pytest.fail(f"the host froze in both attempts: {exc}")
+
+    return wrapper  # type: ignore[return-value]
 
 
 def wait_for(cond: Callable[[], Any], timeout: float, what: str, period: float = 0.01) -> Any:

@@ -42,7 +42,7 @@ from shared.security import (
     users_file,
 )
 from shared.service import QueryServer, open_session, zenoh_config
-from tests.system_harness import Collector, wait_for
+from tests.system_harness import Collector, rerun_if_host_froze, wait_for
 
 log = logging.getLogger("test_security")
 
@@ -552,11 +552,12 @@ def test_no_sim_keys_outside_simulation(creds: Path) -> None:
 @pytest.mark.slow
 @pytest.mark.realtime
 @pytest.mark.xdist_group("realtime")
+@rerun_if_host_froze
 def test_simulated_stack_runs_with_usrpwd(tmp_path: Path) -> None:
     from shared.client import ClientError, client_session, execute, plan
     from shared.codec import decode
     from shared.messages import ErrorReply, ExecuteRequest, FollowerStatus, PlanRequest
-    from tests.system_harness import ALL, stack
+    from tests.system_harness import ALL, assert_run_done, stack
 
     creds = tmp_path / "creds"
     init_credentials(creds)
@@ -587,8 +588,8 @@ def test_simulated_stack_runs_with_usrpwd(tmp_path: Path) -> None:
                 s = decode(status.snapshot()[-1][1], FollowerStatus)
                 return s if s.run_id == ex.run_id and s.state in ("done", "stopped") else None
 
-            last = wait_for(ended, 40, "the run's end", period=0.05)
-            assert last.state == "done", last.reason
+            wait_for(ended, 40, "the run's end", period=0.05)
+            assert_run_done(st, status.snapshot(), ex.run_id)
         finally:
             status.close()
         assert st.launcher.dead() == []

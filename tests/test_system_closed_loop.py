@@ -7,11 +7,12 @@ report's summary.json holds.
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import pytest
 
-from shared.demo import run_demo
+from shared.demo import run_demo_retrying
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime, pytest.mark.xdist_group("realtime")]
 
@@ -26,7 +27,15 @@ RATE = 100.0
 def test_crosses_in_closed_loop(scenario: str, wire: bool, tmp_path: Path) -> None:
     """wire: the world's servos are an emulated Dynamixel bus on a pty and its mocap a NatNet
     server; the production servo driver (dynamixel-sdk) and tracker bridge (natnet) drive it."""
-    summary = run_demo(scenario, tmp_path, live=False, wire=wire)
+    summary = run_demo_retrying(scenario, tmp_path, host_stall_retries=1, live=False, wire=wire)
+    for earlier in summary.get("earlier_attempts", []):
+        # a host freeze (every process stalled, seen by an independent witness) stopped an
+        # earlier attempt on a timeout, as it must; that attempt's report is kept
+        assert (tmp_path / earlier["report"] / "summary.json").exists()
+        assert earlier["host_stalls"] and earlier["stop_reasons"], earlier
+        warnings.warn(
+            f"{scenario}: an attempt was stopped by a host freeze: {earlier}", stacklevel=1
+        )
     assert summary["wire"] is wire
     assert summary["final_state"] == "done", summary["stop_reasons"]
     assert summary["stop_reasons"] == []

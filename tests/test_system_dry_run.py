@@ -12,11 +12,18 @@ import pytest
 from shared.codec import decode, encode
 from shared.demo import wire_env
 from shared.messages import ErrorReply, ExecuteReply, ExecuteRequest, FollowerStatus, PlanRequest
-from tests.system_harness import Collector, stack, wait_for
+from tests.system_harness import (
+    Collector,
+    raise_if_host_froze,
+    rerun_if_host_froze,
+    stack,
+    wait_for,
+)
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime, pytest.mark.xdist_group("realtime")]
 
 
+@rerun_if_host_froze
 def test_dry_run_moves_nothing(tmp_path: Path) -> None:
     from shared.demo import free_port
 
@@ -43,15 +50,17 @@ def test_dry_run_moves_nothing(tmp_path: Path) -> None:
             )
             decode(replies[0].ok.payload.to_bytes(), ExecuteReply)
 
-            def ended() -> FollowerStatus | None:
-                s = decode(status.snapshot()[-1][1], FollowerStatus)
-                return s if s.state in ("stopped", "done") else None
+            def ended() -> tuple[float, FollowerStatus] | None:
+                t, data = status.snapshot()[-1]
+                s = decode(data, FollowerStatus)
+                return (t, s) if s.state in ("stopped", "done") else None
 
             # the flippers never reach configuration 0's angles: nothing moves
-            last = wait_for(ended, 20, "the run to end")
+            t_end, last = wait_for(ended, 20, "the run to end")
             time.sleep(0.2)
         finally:
             status.close()
+        raise_if_host_froze(st, t_end, last)
         assert last.state == "stopped" and last.reason, last
         # nothing moves: the flippers never reach configuration 0 (prepare_timeout), or they
         # are there already and the tracks are commanded while the pose stays (pose_frozen)

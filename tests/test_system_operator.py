@@ -18,7 +18,7 @@ from shared.elevation import ElevationMap
 from shared.inflation import inflate
 from shared.maps import save_npz
 from shared.messages import FollowerStatus, InflatedMapMessage, MapMessage
-from tests.system_harness import Collector, stack, wait_for
+from tests.system_harness import Collector, assert_run_done, rerun_if_host_froze, stack, wait_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime, pytest.mark.xdist_group("realtime")]
 
@@ -42,6 +42,7 @@ def _get_map(st, kind):  # type: ignore[no-untyped-def]
     raise AssertionError("no map")
 
 
+@rerun_if_host_froze
 def test_operator_commands(tmp_path: Path) -> None:
     with stack(sections=SECTIONS) as st:
         p = st.port
@@ -83,10 +84,10 @@ def test_operator_commands(tmp_path: Path) -> None:
             assert pos is not None
             x, y = pos[0], pos[1]
             r = _cli(p, "execute", "--from", str(x), str(y), "--to", str(x + 0.3), str(y), "--wait")
+            assert "accepted run" in r.stdout, (r.stdout, r.stderr)
+            assert_run_done(st, status.snapshot())
             assert r.returncode == 0, (r.stdout, r.stderr)
-            assert "accepted run" in r.stdout
             last = decode(status.snapshot()[-1][1], FollowerStatus)
-            assert last.state == "done"
 
             # execute without waiting, then flipper stop
             x = last.position[0] if last.position else x + 0.3
