@@ -37,6 +37,7 @@ COMMANDS = {
     "servo_driver": "flipper-servo-driver",
     "follower": "flipper-follower",
 }
+OUTPUT_ON_FAILURE = 20_000  # characters of the services' output shown when a test fails
 ALL = ("router", "sim", "mapper", "planner", "tracker_bridge", "servo_driver", "follower")
 
 
@@ -116,6 +117,10 @@ def stack(
         try:
             with client_session(cfg) as session:
                 yield Stack(launcher, session, out, port, host)
+        except BaseException:
+            # the services' output, for pytest's "Captured stdout" of the failing test
+            print(out.text()[-OUTPUT_ON_FAILURE:])
+            raise
         finally:
             launcher.stop()
 

@@ -18,7 +18,14 @@ from shared.elevation import ElevationMap
 from shared.inflation import inflate
 from shared.maps import save_npz
 from shared.messages import FollowerStatus, InflatedMapMessage, MapMessage
-from tests.system_harness import Collector, assert_run_done, rerun_if_host_froze, stack, wait_for
+from tests.system_harness import (
+    Collector,
+    assert_run_done,
+    raise_if_host_froze,
+    rerun_if_host_froze,
+    stack,
+    wait_for,
+)
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime, pytest.mark.xdist_group("realtime")]
 
@@ -94,11 +101,14 @@ def test_operator_commands(tmp_path: Path) -> None:
             r = _cli(p, "execute", "--from", str(x), str(y), "--to", str(x + 0.3), str(y))
             assert r.returncode == 0, r.stderr
 
-            def following() -> bool:
-                s = decode(status.snapshot()[-1][1], FollowerStatus)
-                return s.state == "following"
+            def following_or_ended() -> tuple[float, FollowerStatus] | None:
+                t, data = status.snapshot()[-1]
+                s = decode(data, FollowerStatus)
+                return (t, s) if s.state in ("following", "stopped", "done") else None
 
-            wait_for(following, 30, "following")
+            t_s, s = wait_for(following_or_ended, 30, "following")
+            raise_if_host_froze(st, t_s, s)
+            assert s.state == "following", s
             r = _cli(p, "stop", "--reason", "operator test")
             assert r.returncode == 0, r.stderr
 
@@ -107,6 +117,8 @@ def test_operator_commands(tmp_path: Path) -> None:
                 return s if s.state == "stopped" else None
 
             s = wait_for(stopped, 2, "stopped")
+            if not (s.reason and "operator test" in s.reason):
+                raise_if_host_froze(st, time.monotonic(), s)
             assert s.reason and "operator test" in s.reason
             # an execute with a plan file for another map is refused with the reason
             r = _cli(p, "execute", str(tmp_path / "missing.json"))
