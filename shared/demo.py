@@ -172,6 +172,8 @@ def run_demo(
     extra_env: dict[str, str] | None = None,
     timeout: float = 900.0,
     wire: bool = False,
+    physics: str = "quasi_static",
+    friction: float | None = None,
 ) -> dict[str, Any]:
     """Bring the simulation up, plan, follow, record, report; returns the summary."""
     from shared.client import client_session, execute, plan
@@ -185,7 +187,12 @@ def run_demo(
     env = local_env(
         port,
         mapper={"map": scenario, "start": list(start), "goal": list(goal)},
-        sim={"map": scenario, "start": [start[0], start[1], 0.0]},
+        sim={
+            "map": scenario,
+            "start": [start[0], start[1], 0.0],
+            "physics": physics,
+            **({} if friction is None else {"friction": friction}),
+        },
     )
     if wire:
         env.update(wire_env(port))
@@ -245,6 +252,8 @@ def run_demo(
         extra={
             "scenario": scenario,
             "wire": wire,
+            "physics": physics,
+            "friction": cfg.sim.friction if physics == "mujoco" else None,
             "plan_query_round_trip": round_trip,
             "planning_time": reply.planning_time,
             "services_died": [f"{n} (exit {c})" for n, c in dead],
@@ -349,6 +358,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             step=args.step,
             live=not args.quiet,
             wire=args.wire,
+            physics=args.physics,
+            friction=args.friction,
         )
     except RuntimeError as exc:
         sys.stderr.write(f"flipper demo: {exc}\n")
@@ -406,6 +417,14 @@ def add_demo_command(sub: Any) -> None:
         help="the simulated world speaks the real protocols (an emulated Dynamixel bus, a "
         "NatNet server) and the production servo driver and tracker bridge use them",
     )
+    p.add_argument(
+        "--physics",
+        choices=("quasi_static", "mujoco"),
+        default="quasi_static",
+        help="the simulated world: quasi_static (geometry) or mujoco (rigid-body physics; "
+        "default %(default)s)",
+    )
+    p.add_argument("--friction", type=float, help="mujoco: sliding friction (default 0.7)")
     p.add_argument(
         "--host-stall-retries",
         type=_non_negative_int,

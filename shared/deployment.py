@@ -218,6 +218,25 @@ class SimConfig(_Section):
         "/tmp/flipper-sim-dynamixel", description="path of the emulated bus (a symlink to a pty)"
     )
     natnet_version: Literal["3.1", "4.1"] = "4.1"
+    physics: Literal["quasi_static", "mujoco"] = Field(
+        "quasi_static",
+        description="quasi_static: the robot's geometric rest pose on the terrain (checks "
+        "geometry); mujoco: rigid-body physics (grip, slip, rollover, stuck flippers)",
+    )
+    friction: float = Field(0.7, gt=0, description="mujoco: sliding friction, robot/terrain")
+    physics_timestep: float = Field(0.002, gt=0, le=0.01, description="mujoco: s per step")
+    hfield_resolution: float = Field(
+        0.01, gt=0, description="mujoco: m, terrain height-field cell (>= the map's)"
+    )
+    track_spacing: float = Field(0.015, gt=0, description="mujoco: m between track spheres")
+    flipper_spacing: float = Field(0.02, gt=0, description="mujoco: m between flipper spheres")
+    flipper_mass: float = Field(0.05, gt=0, description="mujoco: kg of each flipper")
+    belly_clearance: float = Field(
+        0.01, ge=0, description="mujoco: m the belly sits above the tracks' ground line"
+    )
+    flipper_kp: float = Field(60.0, gt=0, description="mujoco: flipper servo N m/rad")
+    flipper_kv: float = Field(0.5, ge=0, description="mujoco: flipper servo N m s/rad")
+    flipper_torque_max: float = Field(3.0, gt=0, description="mujoco: flipper servo N m")
 
 
 class SecuritySettings(_Section):

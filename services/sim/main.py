@@ -34,15 +34,15 @@ import numpy as np
 import zenoh
 
 from services.sim.motors import BusMotors, MotorLink, ZenohMotors
-from services.sim.world import QuasiStaticWorld, WorldError
+from services.sim.world import QuasiStaticWorld, World, WorldError
 from shared.codec import encode
-from shared.deployment import DeploymentConfig
-from shared.elevation import MapError
+from shared.deployment import DeploymentConfig, SimConfig
+from shared.elevation import ElevationMap, MapError
 from shared.inflation import inflate_map
 from shared.maps import load_map
 from shared.messages import Pose, SimJointsState
 from shared.pose import matrix_from_quaternion, quaternion_from_matrix
-from shared.robot import load_robot
+from shared.robot import RobotModel, load_robot
 from shared.service import LatestValue, ServiceContext, log_limited, main_of
 
 log = logging.getLogger("flipper.sim")
@@ -104,19 +104,11 @@ def _body(ctx: ServiceContext) -> None:
     sc = ctx.cfg.sim
     robot = load_robot(sc.robot)
     emap = load_map(sc.map, (sc.start[0], sc.start[1]), (sc.start[0] + 1.5, sc.start[1]))
-    inflated = inflate_map(emap, robot.geometry.wheel_radius)
-    world = QuasiStaticWorld(
-        inflated,
-        robot,
-        sc,
-        x=sc.start[0],
-        y=sc.start[1],
-        yaw=sc.start[2],
-        flippers=np.array(sc.start_flippers),
-    )
+    world = _make_world(sc, emap, robot)
     q = world.q
     ctx.log.info(
-        "world %s; robot at (%.3f, %.3f, %.3f) pitch %.1f roll %.1f deg; %g Hz",
+        "%s world %s; robot at (%.3f, %.3f, %.3f) pitch %.1f roll %.1f deg; %g Hz",
+        sc.physics,
         emap.source,
         q[0],
         q[1],
@@ -154,6 +146,26 @@ def _body(ctx: ServiceContext) -> None:
         sub.undeclare()
 
 
+def _make_world(sc: SimConfig, emap: ElevationMap, robot: RobotModel) -> World:
+    x, y, yaw = sc.start
+    flippers = np.array(sc.start_flippers)
+    if sc.physics == "mujoco":
+        from services.sim.mjcf import physics_settings
+        from services.sim.mujoco_world import MujocoWorld
+
+        world = MujocoWorld(emap, robot, sc, physics_settings(sc), x, y, yaw, flippers)
+        log.info(
+            "MuJoCo physics: friction %g, timestep %g s, height field %g m, %d geoms",
+            sc.friction,
+            sc.physics_timestep,
+            world.terrain.resolution,
+            world.model.ngeom,
+        )
+        return world
+    inflated = inflate_map(emap, robot.geometry.wheel_radius)
+    return QuasiStaticWorld(inflated, robot, sc, x, y, yaw, flippers)
+
+
 @dataclass
 class _NatNet:
     server: Any
@@ -188,18 +200,18 @@ def _natnet_server(cfg: DeploymentConfig) -> _NatNet:
 class _Shared:
     """What the clock thread publishes: the world's latest measured state (lock-protected)."""
 
-    def __init__(self, world: QuasiStaticWorld) -> None:
+    def __init__(self, world: World) -> None:
         self.lock = threading.Lock()
         self.lost = False
         self.sim_time = 0.0
         self._snap(world)
 
-    def _snap(self, world: QuasiStaticWorld) -> None:
+    def _snap(self, world: World) -> None:
         self.position, self.quat = world.mocap()
         js = world.joint_state()
         self.tracks, self.flippers = js.track_speeds, js.flippers
 
-    def update(self, world: QuasiStaticWorld, sim_time: float, lost: bool) -> None:
+    def update(self, world: World, sim_time: float, lost: bool) -> None:
         with self.lock:
             self._snap(world)
             self.sim_time = sim_time
@@ -267,7 +279,7 @@ def _publish_on_ticks(
 def _step_world(
     ctx: ServiceContext,
     state: _Shared,
-    world: QuasiStaticWorld,
+    world: World,
     motors: MotorLink,
     dt: float,
 ) -> None:
@@ -311,6 +323,8 @@ def _args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--start", nargs=3, type=float, metavar=("X", "Y", "YAW"), help="O and yaw")
     p.add_argument("--mocap-noise", type=float, help="m, std dev of the mocap position noise")
     p.add_argument("--mocap-latency", type=float, help="s")
+    p.add_argument("--physics", choices=("quasi_static", "mujoco"), help="the world's model")
+    p.add_argument("--friction", type=float, help="mujoco: sliding friction")
 
 
 def _over(args: argparse.Namespace) -> dict[str, Any]:
@@ -319,6 +333,8 @@ def _over(args: argparse.Namespace) -> dict[str, Any]:
         "sim.start": args.start,
         "sim.mocap_noise_position": args.mocap_noise,
         "sim.mocap_latency": args.mocap_latency,
+        "sim.physics": args.physics,
+        "sim.friction": args.friction,
     }
 
 
@@ -326,9 +342,20 @@ def _check(cfg: DeploymentConfig) -> None:
     sc = cfg.sim
     load_robot(sc.robot)
     try:
-        load_map(sc.map, (sc.start[0], sc.start[1]), (sc.start[0] + 1.5, sc.start[1]))
+        emap = load_map(sc.map, (sc.start[0], sc.start[1]), (sc.start[0] + 1.5, sc.start[1]))
     except MapError as exc:
         raise ValueError(f"sim.map: {exc}") from None
+    if sc.physics == "mujoco":
+        from services.sim.mjcf import physics_settings, terrain_from_map
+
+        try:
+            import mujoco  # noqa: F401
+        except ImportError:
+            raise ValueError("sim.physics mujoco needs the mujoco package") from None
+        try:
+            terrain_from_map(emap, physics_settings(sc).hfield_resolution)
+        except ValueError as exc:
+            raise ValueError(f"sim.map for mujoco: {exc}") from None
 
 
 main = main_of(

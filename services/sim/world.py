@@ -128,6 +128,29 @@ class WorldParams(Protocol):
     def track_time_constant(self) -> float: ...
 
 
+class World(Protocol):
+    """What the sim service steps and reads: :class:`QuasiStaticWorld` or the MuJoCo one
+    (``services.sim.mujoco_world.MujocoWorld``)."""
+
+    @property
+    def q(self) -> FloatArray: ...
+
+    @property
+    def flippers(self) -> FloatArray: ...
+
+    def joint_state(self) -> JointState: ...
+
+    def mocap(self) -> tuple[FloatArray, FloatArray]: ...
+
+    def step(
+        self,
+        dt: float,
+        track_left_cmd: float,
+        track_right_cmd: float,
+        flipper_cmd: ArrayLike | None = None,
+    ) -> object: ...
+
+
 @dataclass(frozen=True)
 class Params:
     """A plain :class:`WorldParams` (defaults as ``SimConfig``'s)."""
