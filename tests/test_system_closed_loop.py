@@ -71,3 +71,10 @@ def test_the_stack_runs_unchanged_on_the_physics_world(tmp_path: Path) -> None:
     assert abs(summary["pose_rate_hz"] - RATE) <= 0.05 * RATE, summary["pose_rate_hz"]
     assert summary["success"], summary["checks"]
     assert "MuJoCo physics: friction 0.7" in (tmp_path / "logs" / "sim.log").read_text()
+    # the rendered view (MuJoCo's offscreen renderer, EGL): six frames of the run side by side
+    assert "render.png" in summary["figures"], summary["warnings"]
+    import matplotlib.image
+
+    strip = matplotlib.image.imread(tmp_path / "render.png")
+    assert strip.shape[:2] == (240, 6 * 320)
+    assert float(strip[..., :3].std()) > 0.02  # not a blank image
