@@ -23,7 +23,7 @@ FloatArray = NDArray[np.float64]
 FRAME_WIDTH = 320  # px per frame
 FRAME_HEIGHT = 240
 CAMERA_DISTANCE = 0.9  # m from the robot's base centre
-CAMERA_AZIMUTH = 235.0  # deg: from the front left
+CAMERA_AZIMUTH = 60.0  # deg: looking along (+x, +y), from behind on the right: +x to the right
 CAMERA_ELEVATION = -18.0  # deg
 
 
