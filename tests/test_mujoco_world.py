@@ -155,3 +155,25 @@ def test_the_physics_can_say_no() -> None:
     assert held[2] < 0.5 * top and held[0] < 0.4, held
     climbed = drive(0.7, [0.7, 0.7, 0.0, 0.0])
     assert climbed[0] > held[0] + 0.3, climbed
+
+
+def test_rendered_frames_show_the_robot() -> None:
+    """The offscreen renderer (EGL) draws the robot at recorded poses: frames differ where
+    the robot moved, and the flipper angles change the picture."""
+    from services.sim.render import FRAME_HEIGHT, FRAME_WIDTH, render_frames
+    from shared.pose import rigid_body_pose
+
+    pos, quat = [], []
+    for x in (0.2, 0.2, 0.6):
+        p, q = rigid_body_pose(np.array([x, 0.0, 0.035]), 0.0, 0.0, 0.0, ROBOT)
+        pos.append(p)
+        quat.append(q)
+    flippers = np.array([[0.0] * 4, [0.9, 0.9, 0.9, 0.9], [0.0] * 4])
+    frames = render_frames(FLAT, ROBOT, PhysicsSettings(), np.array(pos), np.array(quat), flippers)
+    assert frames.shape == (3, FRAME_HEIGHT, FRAME_WIDTH, 3) and frames.dtype == np.uint8
+    assert all(float(f.std()) > 5.0 for f in frames)  # not blank
+    # same place, flippers raised: a different picture; the camera follows the robot, so
+    # the same flippers 0.4 m further on look alike except for the terrain's speckle
+    raised = np.abs(frames[1].astype(int) - frames[0].astype(int)).mean()
+    moved = np.abs(frames[2].astype(int) - frames[0].astype(int)).mean()
+    assert raised > 2.0 * moved, (raised, moved)

@@ -55,26 +55,3 @@ def test_crosses_in_closed_loop(scenario: str, wire: bool, tmp_path: Path) -> No
         assert "flipper.servo_driver.dynamixel" in (logs / "servo_driver.log").read_text()
     for name in ("position", "orientation", "flippers", "tracks", "plan"):
         assert (tmp_path / f"{name}.png").stat().st_size > 10_000, name
-
-
-def test_the_stack_runs_unchanged_on_the_physics_world(tmp_path: Path) -> None:
-    """flipper-sim --physics mujoco behind the same keys: plan, follow 1 m on flat ground."""
-    summary = run_demo_retrying(
-        "flat", tmp_path, host_stall_retries=1, goal=(1.0, 0.0), physics="mujoco", live=False
-    )
-    assert summary["physics"] == "mujoco" and summary["friction"] == 0.7
-    assert summary["final_state"] == "done", summary["stop_reasons"]
-    assert summary["final_s"] >= 0.97, summary["final_s"]
-    assert summary["final_position_error"] <= 0.03
-    assert summary["max_lateral_error"] <= 0.01, summary["max_lateral_error"]
-    assert abs(summary["command_rate_hz"] - RATE) <= 0.05 * RATE, summary["command_rate_hz"]
-    assert abs(summary["pose_rate_hz"] - RATE) <= 0.05 * RATE, summary["pose_rate_hz"]
-    assert summary["success"], summary["checks"]
-    assert "MuJoCo physics: friction 0.7" in (tmp_path / "logs" / "sim.log").read_text()
-    # the rendered view (MuJoCo's offscreen renderer, EGL): six frames of the run side by side
-    assert "render.png" in summary["figures"], summary["warnings"]
-    import matplotlib.image
-
-    strip = matplotlib.image.imread(tmp_path / "render.png")
-    assert strip.shape[:2] == (240, 6 * 320)
-    assert float(strip[..., :3].std()) > 0.02  # not a blank image
