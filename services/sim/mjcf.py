@@ -270,12 +270,7 @@ def robot_mjcf(
         add("      </body>")
     add("    </body>")
     add("  </worldbody>")
-    add("  <contact>")
-    add('    <exclude body1="base" body2="alpha_l"/>')
-    add('    <exclude body1="base" body2="alpha_r"/>')
-    add('    <exclude body1="base" body2="beta_l"/>')
-    add('    <exclude body1="base" body2="beta_r"/>')
-    add("  </contact>")
+    # no contact exclusions: MuJoCo already ignores parent-child (base-flipper) contacts
     add("  <actuator>")
     for name in FLIPPERS:
         add(

@@ -30,7 +30,7 @@ from services.sim.mjcf import FLIPPERS, PhysicsSettings, belt_geoms, robot_mjcf,
 from services.sim.world import JointState, Params, WorldError, WorldParams, rest_pose
 from shared.elevation import ElevationMap
 from shared.inflation import inflate_map
-from shared.kinematics import NQ, OX, OZ, PITCH, ROLL, YAW
+from shared.kinematics import NQ, OX, OZ, PITCH, ROLL, YAW, rotation
 from shared.pose import euler_from_matrix, quaternion_from_matrix
 from shared.robot import RobotModel
 
@@ -98,8 +98,6 @@ class MujocoWorld:
         self._belts = (np.array(belts["l"]), np.array(belts["r"]))
         self._r = robot.geometry.wheel_radius
         # the base pitched and rolled as at rest, the flippers at their start angles
-        from shared.kinematics import rotation
-
         rot = rotation(np.array(yaw), np.array(rest.pitch), np.array(rest.roll))
         qx, qy, qz, qw = quaternion_from_matrix(rot)
         self.data.qpos[3:7] = (qw, qx, qy, qz)
@@ -141,20 +139,12 @@ class MujocoWorld:
     def joint_state(self) -> JointState:
         return JointState(self._tracks.copy(), self.flippers)
 
-    def flipper_torques(self) -> FloatArray:
-        """The flipper actuators' torques now (4,) (N m)."""
-        return np.asarray(self.data.actuator_force[self._act], dtype=np.float64).copy()
-
     def mocap(self) -> tuple[FloatArray, FloatArray]:
         """The motion-capture rigid body: position (3,) and quaternion (4,) x, y, z, w."""
         rot = self._rotation()
         offset = np.asarray(self.robot.rigid_body_offset, dtype=np.float64)
         position = np.asarray(self.data.xpos[self._base], dtype=np.float64) + rot @ offset
         return position, quaternion_from_matrix(rot)
-
-    def up(self) -> FloatArray:
-        """The base's z axis in the world (3,): z < 0 means the robot is upside down."""
-        return self._rotation()[:, 2].copy()
 
     # -- stepping ------------------------------------------------------------------------------
 
