@@ -15,6 +15,7 @@ import time
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+from shared.contact import warm_up  # noqa: E402
 from shared.inflation import inflate_map  # noqa: E402
 from shared.maps import authors_run_end, load_authors_png, shared_data_dir  # noqa: E402
 from shared.planner import Planner  # noqa: E402
@@ -50,10 +51,14 @@ def main() -> int:
         print(f"no maps at {shared_data_dir()}", file=sys.stderr)
         return 2
     cfg = PlannerConfig(step=0.015)
+    # numba compiles the kernels on first use (cached in __pycache__ afterwards): reported
+    # apart, as the planner service does it before it says it is ready
+    warm = warm_up()
     load, infl, plan, outcome = plan_one("step_20", cfg)
     verdict = "PASS" if plan <= TARGET_PLAN_S else "MISS"
     print("| what | measured | target |")
     print("|---|---|---|")
+    print(f"| compile or load the planner's kernels (once per process) | {warm:.2f} s | - |")
     print(f"| load step_20.png | {load * 1e3:.1f} ms | - |")
     print(f"| inflate 800x800 @ 3 mm | {infl * 1e3:.1f} ms | <= 40 ms |")
     print(

@@ -154,6 +154,53 @@ def _closed_cell_max(
 
 
 def segment_gaps(grid: Grid, a: FloatArray, b: FloatArray, eps: float) -> SegmentGaps:
+    """Minimum of z - D over whole segments a -> b (N, 3), exactly (see ``segment_gaps_numpy``,
+    the vectorised reference); a compiled loop over each segment's cells."""
+    from shared.contact_kernels import segment_gaps_kernel
+
+    a = _owned(np.asarray(a, dtype=np.float64).reshape(-1, 3), (-1, 3))
+    b = _owned(np.asarray(b, dtype=np.float64).reshape(-1, 3), (-1, 3))
+    n = a.shape[0]
+    min_gap = np.empty(n)
+    unknown = np.empty(n, bool)
+    outside = np.empty(n, bool)
+    touch_xy = np.empty((n, 2, 2))
+    touch = np.empty(n, bool)
+    segment_gaps_kernel(
+        _grid_d(grid),
+        float(grid.resolution),
+        float(grid.origin[0]),
+        float(grid.origin[1]),
+        a,
+        b,
+        float(eps),
+        min_gap,
+        unknown,
+        outside,
+        touch_xy,
+        touch,
+    )
+    return SegmentGaps(min_gap, unknown, outside, touch_xy, np.stack([touch, touch], axis=1))
+
+
+def _grid_d(grid: Grid) -> FloatArray:
+    """The grid's heights as a read-only C-contiguous float64 view (a copy only when not
+    already so): always the same array type, so each kernel is compiled once."""
+    d = np.ascontiguousarray(grid.d, dtype=np.float64).view()
+    d.flags.writeable = False
+    return d
+
+
+def _owned(x: FloatArray, shape: tuple[int, ...]) -> FloatArray:
+    """A fresh writable C-contiguous float64 copy of ``x`` broadcast to ``shape`` (-1 keeps
+    that axis): the kernels' per-element inputs, of one array type."""
+    x = np.asarray(x, dtype=np.float64)
+    if -1 in shape:
+        shape = tuple(x.shape[i] if s == -1 else s for i, s in enumerate(shape))
+    return np.array(np.broadcast_to(x, shape), dtype=np.float64, order="C", copy=True)
+
+
+def segment_gaps_numpy(grid: Grid, a: FloatArray, b: FloatArray, eps: float) -> SegmentGaps:
     """Minimum of z - D over whole segments a -> b (N, 3), exactly: within each crossed cell z
     is linear, so its minimum is at an end of the cell's interval. A segment point with
     z <= D + eps touches; the first and the last touching points are returned."""
@@ -236,6 +283,43 @@ def _window_cells(
 
 
 def roll_first_contact(
+    grid: Grid,
+    p_ref: FloatArray,
+    axis: FloatArray,
+    side: FloatArray,
+    base_length: float,
+    width: float,
+    upper: FloatArray,
+    eps: float,
+) -> FloatArray:
+    """The roll of first contact (see ``roll_first_contact_numpy``, the vectorised
+    reference, for the definition); a compiled loop over each pivot's cells."""
+    from shared.contact_kernels import roll_first_contact_kernel
+
+    p = _owned(np.asarray(p_ref, dtype=np.float64).reshape(-1, 3), (-1, 3))
+    n = p.shape[0]
+    u = _owned(np.asarray(axis, np.float64).reshape(-1, 3), (n, 3))
+    v = _owned(np.asarray(side, np.float64).reshape(-1, 3), (n, 3))
+    up = _owned(np.asarray(upper, np.float64).reshape(-1), (n,))
+    out = np.empty(n)
+    roll_first_contact_kernel(
+        _grid_d(grid),
+        float(grid.resolution),
+        float(grid.origin[0]),
+        float(grid.origin[1]),
+        p,
+        u,
+        v,
+        float(base_length),
+        float(width),
+        up,
+        float(eps),
+        out,
+    )
+    return out
+
+
+def roll_first_contact_numpy(
     grid: Grid,
     p_ref: FloatArray,
     axis: FloatArray,
@@ -339,6 +423,38 @@ def tilted_first_contact(
     lower: FloatArray,
     upper: FloatArray,
 ) -> FloatArray:
+    """First contact angle in a tilted plane (see ``tilted_first_contact_numpy``, the
+    vectorised reference, for the definition); a compiled loop over each pivot's cells."""
+    from shared.contact_kernels import tilted_first_contact_kernel
+
+    p = _owned(np.asarray(pivots, dtype=np.float64).reshape(-1, 3), (-1, 3))
+    n = p.shape[0]
+    out = np.empty(n)
+    tilted_first_contact_kernel(
+        _grid_d(grid),
+        float(grid.resolution),
+        float(grid.origin[0]),
+        float(grid.origin[1]),
+        p,
+        _owned(e1, (n, 3)),
+        _owned(e2, (n, 3)),
+        float(length),
+        _owned(lower, (n,)),
+        _owned(upper, (n,)),
+        out,
+    )
+    return out
+
+
+def tilted_first_contact_numpy(
+    grid: Grid,
+    pivots: FloatArray,
+    e1: FloatArray,
+    e2: FloatArray,
+    length: float,
+    lower: FloatArray,
+    upper: FloatArray,
+) -> FloatArray:
     """First contact angle of a segment rotating in the plane span(e1, e2) about its pivot.
 
     The segment points along cos(a) e1 + sin(a) e2 and is lowered from ``upper`` to ``lower``
@@ -431,3 +547,19 @@ def tilted_first_contact(
     val = np.where(blocked, np.inf, np.where(swept, tmax + centre, -np.inf))
     np.maximum.at(out, pi_, val)
     return out
+
+
+def warm_up() -> float:
+    """Compile (or load from numba's cache) the kernels behind ``segment_gaps``,
+    ``tilted_first_contact`` and ``roll_first_contact`` on a tiny input; returns the seconds
+    it took. A service calls it before it says it is ready, so no query pays for it."""
+    import time
+
+    t0 = time.perf_counter()
+    g = Grid(np.zeros((4, 4)), 0.01, (0.0, 0.0))
+    p = np.array([[0.01, 0.01, 0.0]])
+    x, z, y = np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 0.0, 1.0]]), np.array([[0.0, 1.0, 0.0]])
+    segment_gaps(g, p, p + x, 0.005)
+    tilted_first_contact(g, p, x, z, 0.02, np.array([-1.0]), np.array([1.0]))
+    roll_first_contact(g, p, x, y, 0.02, 0.02, np.array([1.0]), 0.01)
+    return time.perf_counter() - t0

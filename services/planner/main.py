@@ -24,6 +24,7 @@ import zenoh
 
 from shared.cli import BadInputError, load_planner_config
 from shared.codec import MessageError, decode, encode
+from shared.contact import warm_up
 from shared.deployment import DeploymentConfig
 from shared.elevation import ElevationMap
 from shared.map_wire import map_from_message
@@ -211,6 +212,7 @@ def _body(ctx: ServiceContext) -> None:
             ctx.log.info("map %s/%d (%s)", live.epoch, live.seq, live.inflated.source)
         else:
             ctx.log.warning("no map within %g s; answering no_map until one arrives", pc.map_wait)
+        ctx.log.info("planner kernels ready in %.2f s", warm_up())
         ctx.ready()
         seen = 0
         while not ctx.stop.is_set():

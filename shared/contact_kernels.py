@@ -1,0 +1,481 @@
+"""Compiled loops (numba) for the hot contact and clearance functions of ``shared.contact``.
+
+Each kernel computes, element by element and in the same floating-point order, what the
+vectorised numpy function of the same name in ``shared.contact`` computes with large
+temporary arrays (``*_numpy``: the references the tests compare against). The numpy forms
+sort every segment's cell crossings and pad every pivot's window to the batch's largest;
+these walk the crossings in order and stop at the segment's end, which is what makes the
+planner's per-step evaluation affordable (benchmarks/bench_planner.py).
+
+Arrays in: the grid ``d`` (rows, cols) float64 with NaN for unknown cells, its resolution
+``h`` and origin ``(ox, oy)``; per-element inputs as C-contiguous float64 arrays.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_BIG = 1.0e3  # as shared.contact: height of unknown / outside cells
+_EDGE = 1.0e-9
+_ON_EDGE = 1.0e-7
+
+
+@njit(cache=True, inline="always")
+def _lookup(d: np.ndarray, row: int, col: int) -> float:
+    rows, cols = d.shape
+    if row < 0 or row >= rows or col < 0 or col >= cols:
+        return _BIG
+    v = d[row, col]
+    if math.isnan(v):
+        return _BIG
+    return v
+
+
+@njit(cache=True, inline="always")
+def _first_crossing(pos: float, comp: float, org: float, h: float) -> tuple[float, float, float]:
+    """The first cell-boundary crossing of a ray along one axis: (t, dt-defining terms).
+
+    Returns (cell + 0.5 sgn, sgn, inverse-safe comp); t_k = (org + (c0 + sgn k) h - pos) / comp.
+    """
+    if abs(comp) < 1e-12:
+        return 0.0, 0.0, 0.0
+    cell = np.rint((pos - org) / h)
+    sgn = 1.0 if comp >= 0 else -1.0
+    return cell + 0.5 * sgn, sgn, comp
+
+
+@njit(cache=True, inline="always")
+def _crossing(
+    c0: float, sgn: float, comp: float, k: int, pos: float, org: float, h: float
+) -> float:
+    if comp == 0.0:
+        return np.inf
+    line = org + (c0 + sgn * k) * h
+    return (line - pos) / comp
+
+
+@njit(cache=True, inline="always")
+def _restrict(
+    lo: float, hi: float, c: float, rest: float, a: float, b: float
+) -> tuple[float, float]:
+    """[lo, hi] intersected with the x where a <= c x + rest <= b (unrestricted when c is
+    near zero: the caller's exact test still decides)."""
+    if abs(c) < 1e-6:
+        return lo, hi
+    x1 = (a - rest) / c
+    x2 = (b - rest) / c
+    return max(lo, min(x1, x2)), min(hi, max(x1, x2))
+
+
+@njit(cache=True, inline="always")
+def _col_range(
+    xlo: float, xhi: float, pxi: float, ox: float, h: float, c0: int, w: int
+) -> tuple[int, int]:
+    """Columns (inclusive) whose centre offsets ox + col h - pxi may lie in [xlo, xhi], one
+    cell to spare on each side, within the window c0 +- w."""
+    if not xlo <= xhi:
+        return 0, -1
+    lo = int(np.floor((xlo + pxi - ox) / h)) - 1
+    hi = int(np.ceil((xhi + pxi - ox) / h)) + 1
+    return max(lo, c0 - w), min(hi, c0 + w)
+
+
+@njit(cache=True)
+def segment_gaps_kernel(
+    d: np.ndarray,
+    h: float,
+    ox: float,
+    oy: float,
+    a: np.ndarray,
+    b: np.ndarray,
+    eps: float,
+    min_gap: np.ndarray,
+    unknown: np.ndarray,
+    outside: np.ndarray,
+    touch_xy: np.ndarray,
+    touch: np.ndarray,
+) -> None:
+    """``shared.contact.segment_gaps`` for segments a -> b (N, 3); writes the outputs
+    min_gap (N,), unknown (N,), outside (N,), touch_xy (N, 2, 2) and touch (N,)."""
+    rows, cols = d.shape
+    n = a.shape[0]
+    for i in range(n):
+        ax, ay, az = a[i, 0], a[i, 1], a[i, 2]
+        bx, by, bz = b[i, 0], b[i, 1], b[i, 2]
+        hx, hy = bx - ax, by - ay
+        length = np.hypot(hx, hy)
+        flat = length < 1e-12
+        if flat:
+            dx, dy = 1.0, 0.0
+            slope = 0.0
+        else:
+            dx, dy = hx / length, hy / length
+            slope = (bz - az) / length
+        zmin_ab = min(az, bz)
+        cx0, sx, cmx = _first_crossing(ax, dx, ox, h)
+        cy0, sy, cmy = _first_crossing(ay, dy, oy, h)
+        kx, ky = 0, 0
+        tx = _crossing(cx0, sx, cmx, kx, ax, ox, h)
+        ty = _crossing(cy0, sy, cmy, ky, ay, oy, h)
+        gap = np.inf
+        unk = False
+        out = False
+        t_first = np.inf
+        t_last = -np.inf
+        prev = 0.0
+        first = True
+        while True:
+            if tx <= ty:
+                v = tx
+                kx += 1
+                tx = _crossing(cx0, sx, cmx, kx, ax, ox, h)
+            else:
+                v = ty
+                ky += 1
+                ty = _crossing(cy0, sy, cmy, ky, ay, oy, h)
+            if v < 0.0:
+                v = 0.0
+            last = v >= length
+            if last:
+                v = length
+            t_in, t_out = prev, v
+            prev = v
+            if t_out > t_in + 1e-12 or (first and flat):
+                mid = 0.5 * (t_in + t_out)
+                col = int(np.rint((ax + mid * dx - ox) / h))
+                row = int(np.rint((ay + mid * dy - oy) / h))
+                if row < 0 or row >= rows or col < 0 or col >= cols:
+                    out = True
+                else:
+                    dv = d[row, col]
+                    if math.isnan(dv):
+                        unk = True
+                    else:
+                        if flat:
+                            z_in = zmin_ab
+                            z_out = zmin_ab
+                        else:
+                            z_in = az + slope * t_in
+                            z_out = az + slope * t_out
+                        g = min(z_in, z_out) - dv
+                        if g < gap:
+                            gap = g
+                        thr = dv + eps
+                        ok_in = z_in <= thr
+                        ok_out = z_out <= thr
+                        if ok_in:
+                            t_first = min(t_first, t_in)
+                            t_last = max(t_last, t_in)
+                        if ok_out:
+                            t_first = min(t_first, t_out)
+                            t_last = max(t_last, t_out)
+                        if ok_in != ok_out:
+                            dz = z_out - z_in
+                            if abs(dz) < 1e-15:
+                                dz = 1.0
+                            f = (thr - z_in) / dz
+                            f = min(max(f, 0.0), 1.0)
+                            t_c = t_in + f * (t_out - t_in)
+                            t_first = min(t_first, t_c)
+                            t_last = max(t_last, t_c)
+            first = False
+            if last:
+                break
+        # the end points against every cell whose closed square holds them
+        for e in range(2):
+            if e == 0:
+                ex, ey, ez, et = ax, ay, az, 0.0
+            else:
+                ex, ey, ez, et = bx, by, bz, length
+            vr = (ey - oy) / h
+            vc = (ex - ox) / h
+            r_lo = int(np.rint(vr - _ON_EDGE))
+            r_hi = int(np.rint(vr + _ON_EDGE))
+            c_lo = int(np.rint(vc - _ON_EDGE))
+            c_hi = int(np.rint(vc + _ON_EDGE))
+            best = -np.inf
+            e_unk = False
+            e_out = False
+            for rr in (r_lo, r_hi):
+                for cc in (c_lo, c_hi):
+                    if rr < 0 or rr >= rows or cc < 0 or cc >= cols:
+                        e_out = True
+                    else:
+                        dv = d[rr, cc]
+                        if math.isnan(dv):
+                            e_unk = True
+                        elif dv > best:
+                            best = dv
+            unk = unk or e_unk
+            out = out or e_out
+            if not e_unk and not e_out:
+                g = ez - best
+                if g < gap:
+                    gap = g
+                if ez <= best + eps:
+                    t_first = min(t_first, et)
+                    t_last = max(t_last, et)
+        min_gap[i] = gap
+        unknown[i] = unk
+        outside[i] = out
+        has = t_first < np.inf
+        touch[i] = has
+        if has:
+            touch_xy[i, 0, 0] = ax + t_first * dx
+            touch_xy[i, 0, 1] = ay + t_first * dy
+            touch_xy[i, 1, 0] = ax + t_last * dx
+            touch_xy[i, 1, 1] = ay + t_last * dy
+        else:
+            touch_xy[i, 0, 0] = ax
+            touch_xy[i, 0, 1] = ay
+            touch_xy[i, 1, 0] = ax
+            touch_xy[i, 1, 1] = ay
+
+
+@njit(cache=True, error_model="numpy")
+def tilted_first_contact_kernel(
+    d: np.ndarray,
+    h: float,
+    ox: float,
+    oy: float,
+    p: np.ndarray,
+    e1: np.ndarray,
+    e2: np.ndarray,
+    length: float,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """``shared.contact.tilted_first_contact`` for pivots p (N, 3) with plane axes e1, e2
+    (N, 3) and angle ranges lower, upper (N,); writes out (N,)."""
+    n = p.shape[0]
+    w = int(np.ceil((length + h) / h)) + 1
+    dcx = np.empty(4)
+    dcy = np.empty(4)
+    # np.linspace(0, pi, 4, endpoint=False) is exactly k * (pi / 4)
+    step = np.pi / 4.0
+    for k in range(4):
+        ang = k * step
+        dcx[k] = np.cos(ang)
+        dcy[k] = np.sin(ang)
+    a_0 = np.empty(5)
+    a_1 = np.empty(5)
+    bb = np.empty(5)
+    px = np.empty(20)
+    py = np.empty(20)
+    cand = np.empty(20, np.bool_)
+    rel = np.empty(20)
+    half = 0.5 * h
+    tol = 1e-9
+    ll = length * length
+    reach = np.empty(4)
+    for i in range(n):
+        pxi, pyi, pzi = p[i, 0], p[i, 1], p[i, 2]
+        a1x, a1y, a1z = e1[i, 0], e1[i, 1], e1[i, 2]
+        a2x, a2y, a2z = e2[i, 0], e2[i, 1], e2[i, 2]
+        for k in range(4):
+            m1 = a1x * dcx[k] + a1y * dcy[k]
+            m2 = a2x * dcx[k] + a2y * dcy[k]
+            reach[k] = length * np.hypot(m1, m2) + h * 0.75
+        r0 = int(np.rint((pyi - oy) / h))
+        c0 = int(np.rint((pxi - ox) / h))
+        centre = 0.5 * (lower[i] + upper[i])
+        lo_r = lower[i] - centre
+        hi_r = upper[i] - centre
+        best = -np.inf
+        # half-plane normals do not depend on the cell
+        a_0[0], a_1[0] = -a1x, -a2x
+        a_0[1], a_1[1] = a1x, a2x
+        a_0[2], a_1[2] = -a1y, -a2y
+        a_0[3], a_1[3] = a1y, a2y
+        a_0[4], a_1[4] = a1z, a2z
+        for dr in range(-w, w + 1):
+            row = r0 + dr
+            cy = oy + row * h - pyi
+            # the prefilter's octagon, per row: only columns it may keep are visited
+            xlo, xhi = -np.inf, np.inf
+            for k in range(4):
+                xlo, xhi = _restrict(xlo, xhi, dcx[k], cy * dcy[k], -reach[k], reach[k])
+            col_lo, col_hi = _col_range(xlo, xhi, pxi, ox, h, c0, w)
+            for col in range(col_lo, col_hi + 1):
+                dc = col - c0
+                if abs(dr) <= 1 and abs(dc) <= 1:
+                    continue
+                cx = ox + col * h - pxi
+                keep = True
+                for k in range(4):
+                    if abs(cx * dcx[k] + cy * dcy[k]) > reach[k]:
+                        keep = False
+                        break
+                if not keep:
+                    continue
+                dd = _lookup(d, row, col) - pzi
+                bb[0] = half - cx
+                bb[1] = cx + half
+                bb[2] = half - cy
+                bb[3] = cy + half
+                bb[4] = dd
+                m = 0
+                for ii in range(5):
+                    for jj in range(ii + 1, 5):
+                        det = a_0[ii] * a_1[jj] - a_1[ii] * a_0[jj]
+                        if abs(det) > 1e-12:
+                            vx = (bb[ii] * a_1[jj] - bb[jj] * a_1[ii]) / det
+                            vy = (a_0[ii] * bb[jj] - a_0[jj] * bb[ii]) / det
+                            px[m] = vx
+                            py[m] = vy
+                            cand[m] = vx * vx + vy * vy <= ll * (1 + 1e-12)
+                        else:
+                            px[m] = 0.0
+                            py[m] = 0.0
+                            cand[m] = False
+                        m += 1
+                for ii in range(5):
+                    an = np.hypot(a_0[ii], a_1[ii])
+                    if an > 1e-12:
+                        d0 = bb[ii] / an
+                        x0 = a_0[ii] / an * d0
+                        y0 = a_1[ii] / an * d0
+                        rr = ll - d0 * d0
+                        sq = np.sqrt(max(rr, 0.0))
+                        tx, ty = -a_1[ii] / an, a_0[ii] / an
+                        px[10 + ii] = x0 + sq * tx
+                        py[10 + ii] = y0 + sq * ty
+                        px[15 + ii] = x0 - sq * tx
+                        py[15 + ii] = y0 - sq * ty
+                        cand[10 + ii] = rr >= 0
+                        cand[15 + ii] = rr >= 0
+                    else:
+                        cand[10 + ii] = False
+                        cand[15 + ii] = False
+                any_c = False
+                rmax = -np.inf
+                rmin = np.inf
+                for q in range(20):
+                    if not cand[q]:
+                        continue
+                    for jj in range(5):
+                        if a_0[jj] * px[q] + a_1[jj] * py[q] > bb[jj] + tol * (1 + abs(bb[jj])):
+                            cand[q] = False
+                            break
+                    if not cand[q]:
+                        continue
+                    x = np.arctan2(py[q], px[q]) - centre
+                    r = np.arctan2(np.sin(x), np.cos(x))
+                    rel[q] = r
+                    any_c = True
+                    rmax = max(rmax, r)
+                    rmin = min(rmin, r)
+                if not any_c:
+                    continue
+                if rmax > 0.5 * np.pi and rmin < -0.5 * np.pi:
+                    rmax = -np.inf
+                    rmin = np.inf
+                    for q in range(20):
+                        if cand[q]:
+                            r = rel[q] + 2 * np.pi if rel[q] < 0 else rel[q]
+                            rmax = max(rmax, r)
+                            rmin = min(rmin, r)
+                if rmax >= hi_r and rmin <= hi_r:
+                    best = np.inf
+                elif rmax < hi_r and rmax >= lo_r:
+                    best = max(best, rmax + centre)
+        out[i] = best
+
+
+@njit(cache=True, error_model="numpy")
+def roll_first_contact_kernel(
+    d: np.ndarray,
+    h: float,
+    ox: float,
+    oy: float,
+    p: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    base_length: float,
+    width: float,
+    upper: np.ndarray,
+    eps: float,
+    out: np.ndarray,
+) -> None:
+    """``shared.contact.roll_first_contact`` for reference S2s p (N, 3), axes u (N, 3),
+    across vectors v (N, 3) and upper limits (N,); writes out (N,)."""
+    n = p.shape[0]
+    radius = 0.5 * np.hypot(base_length, width) + h
+    w = int(np.ceil(radius / h)) + 1
+    inset = 0.5 * h * (1.0 - 1e-6)
+    sub_x = np.array([0.0, inset, inset, -inset, -inset])
+    sub_y = np.array([0.0, inset, -inset, inset, -inset])
+    for i in range(n):
+        ux, uy, uz = u[i, 0], u[i, 1], u[i, 2]
+        vx, vy, vz = v[i, 0], v[i, 1], v[i, 2]
+        nx = vy * uz - vz * uy
+        ny = vz * ux - vx * uz
+        nz = vx * uy - vy * ux
+        if nz < 0:
+            nx, ny, nz = -nx, -ny, -nz
+        pxi, pyi, pzi = p[i, 0], p[i, 1], p[i, 2]
+        cxw = pxi + 0.5 * base_length * ux + 0.5 * width * vx
+        cyw = pyi + 0.5 * base_length * uy + 0.5 * width * vy
+        r0 = int(np.rint((cyw - oy) / h))
+        c0 = int(np.rint((cxw - ox) / h))
+        un = max(np.sqrt(ux * ux + uy * uy), 1e-12)
+        uhx, uhy = ux / un, uy / un
+        slack = width * abs(uz) + h
+        up = upper[i]
+        flat = abs(uz) < 1e-12
+        best = -np.inf
+        found = False
+        for dr in range(-w, w + 1):
+            row = r0 + dr
+            yc = oy + row * h - pyi
+            # the rectangle's horizontal sweep, per row: only columns it may keep are visited
+            xlo, xhi = _restrict(-np.inf, np.inf, uhx, yc * uhy, -slack, base_length + slack)
+            xlo, xhi = _restrict(xlo, xhi, vx, yc * vy, eps - h, width + h)
+            col_lo, col_hi = _col_range(xlo, xhi, pxi, ox, h, c0, w)
+            for col in range(col_lo, col_hi + 1):
+                xc = ox + col * h - pxi
+                along = xc * uhx + yc * uhy
+                across = xc * vx + yc * vy
+                if not (
+                    along >= -slack
+                    and along <= base_length + slack
+                    and across >= eps - h
+                    and across <= width + h
+                ):
+                    continue
+                found = True
+                dz = _lookup(d, row, col) - pzi
+                for s in range(5):
+                    lx = xc + sub_x[s]
+                    ly = yc + sub_y[s]
+                    vt = lx * vx + ly * vy
+                    a0 = lx * ux + ly * uy
+                    n0 = lx * nx + ly * ny
+                    m = np.sqrt(max(width * width - vt * vt, 0.0))
+                    z_hi = min(dz, (m - n0) / nz)
+                    z_lo = (-m - n0) / nz
+                    if flat:
+                        a_ok = a0 >= 0 and a0 <= base_length
+                        za_lo = -np.inf if a_ok else np.inf
+                        za_hi = np.inf if a_ok else -np.inf
+                    else:
+                        za1 = (0.0 - a0) / uz
+                        za2 = (base_length - a0) / uz
+                        za_lo = min(za1, za2)
+                        za_hi = max(za1, za2)
+                    top = min(z_hi, za_hi)
+                    bottom = max(z_lo, za_lo)
+                    if not (vt > eps + _EDGE and vt <= width + _EDGE and top >= bottom):
+                        continue
+                    e_hi = np.arctan2(n0 + top * nz, vt)
+                    if e_hi >= up:
+                        e_lo = np.arctan2(n0 + bottom * nz, vt)
+                        if e_lo <= up:
+                            best = np.inf
+                    else:
+                        best = max(best, e_hi)
+        out[i] = best if found else -np.inf
