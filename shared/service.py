@@ -41,6 +41,7 @@ from shared.keys import Keys
 from shared.security import usrpwd_settings
 
 __all__ = [
+    "GcPauseLog",
     "RateLimiter",
     "ServiceContext",
     "deployment_from_args",
@@ -208,6 +209,47 @@ class ServiceContext:
             self.log.info("ready")
 
 
+GC_PAUSE_WARN = 0.005  # s: a garbage collection this long is logged (it delays every thread)
+
+
+class GcPauseLog:
+    """Times every garbage collection of this process (``gc.callbacks``) and logs, rate
+    limited, those longer than ``threshold`` seconds: such a pause stops every thread of a
+    service, so a late pose or command can be traced to it in the service's log."""
+
+    def __init__(self, log: logging.Logger, threshold: float = GC_PAUSE_WARN) -> None:
+        self.log = log
+        self.threshold = threshold
+        self.longest = 0.0
+        self.count = 0
+        self._t0 = 0.0
+
+    def __call__(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter()
+            return
+        took = time.perf_counter() - self._t0
+        self.longest = max(self.longest, took)
+        if took >= self.threshold:
+            self.count += 1
+            log_limited(
+                self.log,
+                "gc-pause",
+                logging.WARNING,
+                "garbage collection of generation %d took %.1f ms (%d objects freed)",
+                info.get("generation", -1),
+                took * 1e3,
+                info.get("collected", 0),
+            )
+
+    def install(self) -> None:
+        gc.callbacks.append(self)
+
+    def remove(self) -> None:
+        if self in gc.callbacks:
+            gc.callbacks.remove(self)
+
+
 def run_service(
     name: str,
     args: argparse.Namespace,
@@ -259,6 +301,8 @@ def run_service(
         log.error("%s", exc)
         return EXIT_RUNTIME
     code = EXIT_OK
+    gc_log = GcPauseLog(log)
+    gc_log.install()
     try:
         log.info(
             "up (prefix %s, zid %s%s)",
@@ -279,8 +323,9 @@ def run_service(
         log.exception("failed")
         code = EXIT_RUNTIME
     finally:
+        gc_log.remove()
         session.close()
-        log.info("stopped")
+        log.info("stopped (longest garbage collection %.1f ms)", gc_log.longest * 1e3)
     return code
 
 
