@@ -24,7 +24,8 @@ import logging
 import signal
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from typing import Any
 
@@ -182,33 +183,6 @@ def open_session(conf: zenoh.Config, what: str) -> zenoh.Session:
         raise RuntimeError(f"{what}: cannot open the zenoh session: {exc}{hint}") from None
 
 
-@dataclass
-class ServiceContext:
-    """What a service body gets: its name, config, keys, session and the stop event."""
-
-    name: str
-    cfg: DeploymentConfig
-    keys: Keys
-    session: zenoh.Session
-    stop: threading.Event
-    log: logging.Logger
-    token: Any = None
-
-    def ready(self) -> None:
-        """Declare the liveliness token ``<prefix>/alive/<name>``: the service is serving.
-
-        Called by the body once its subscribers, queryables and state are set up, so that a
-        launcher (or a test) that waits on the token finds the service able to answer.
-        """
-        if self.token is None:
-            # the set-up's objects will live as long as the service: move them out of the
-            # garbage collector's reach, so its pauses in the control loops stay short
-            gc.collect()
-            gc.freeze()
-            self.token = self.session.liveliness().declare_token(self.keys.alive(self.name))
-            self.log.info("ready")
-
-
 GC_PAUSE_WARN = 0.005  # s: a garbage collection this long is logged (it delays every thread)
 
 
@@ -223,10 +197,22 @@ class GcPauseLog:
         self.longest = 0.0
         self.count = 0
         self._t0 = 0.0
+        self._quiet = False
+
+    @contextmanager
+    def quiet(self) -> Iterator[None]:
+        """Collections asked for on purpose (before serving) are neither timed nor logged."""
+        self._quiet = True
+        try:
+            yield
+        finally:
+            self._quiet = False
 
     def __call__(self, phase: str, info: dict[str, int]) -> None:
         if phase == "start":
             self._t0 = time.perf_counter()
+            return
+        if self._quiet:
             return
         took = time.perf_counter() - self._t0
         self.longest = max(self.longest, took)
@@ -248,6 +234,35 @@ class GcPauseLog:
     def remove(self) -> None:
         if self in gc.callbacks:
             gc.callbacks.remove(self)
+
+
+@dataclass
+class ServiceContext:
+    """What a service body gets: its name, config, keys, session and the stop event."""
+
+    name: str
+    cfg: DeploymentConfig
+    keys: Keys
+    session: zenoh.Session
+    stop: threading.Event
+    log: logging.Logger
+    token: Any = None
+    gc_log: GcPauseLog | None = None
+
+    def ready(self) -> None:
+        """Declare the liveliness token ``<prefix>/alive/<name>``: the service is serving.
+
+        Called by the body once its subscribers, queryables and state are set up, so that a
+        launcher (or a test) that waits on the token finds the service able to answer.
+        """
+        if self.token is None:
+            # the set-up's objects will live as long as the service: move them out of the
+            # garbage collector's reach, so its pauses in the control loops stay short
+            with self.gc_log.quiet() if self.gc_log is not None else nullcontext():
+                gc.collect()
+            gc.freeze()
+            self.token = self.session.liveliness().declare_token(self.keys.alive(self.name))
+            self.log.info("ready")
 
 
 def run_service(
@@ -310,7 +325,7 @@ def run_service(
             session.info.zid(),
             f", {cfg.security.mode} as {name}" if cfg.security.mode != "none" else "",
         )
-        ctx = ServiceContext(name, cfg, keys, session, stop, log)
+        ctx = ServiceContext(name, cfg, keys, session, stop, log, gc_log=gc_log)
         try:
             body(ctx)
         finally:
