@@ -35,3 +35,7 @@ services:
   follower:
     <<: *service
     command: ["flipper-follower"]
+  recorder:
+    <<: *service
+    command: ["flipper-recorder", "--directory", "/var/lib/flipper/runs"]
+    volumes: ["./runs:/var/lib/flipper/runs"]

@@ -162,6 +162,9 @@ def _build_parser() -> argparse.ArgumentParser:
     from shared.security import add_security_command
 
     add_security_command(sub)
+    from shared.report_cli import add_report_command
+
+    add_report_command(sub)
     return parser
 
 

@@ -27,18 +27,14 @@ from typing import Any
 
 import numpy as np
 
-from shared.codec import MessageError, decode
 from shared.host_stalls import HostStallWatch, Stall, stalls_overlapping
 from shared.keys import Keys
 from shared.messages import (
     ErrorReply,
     ExecuteRequest,
-    FollowerStatus,
     PlanRequest,
-    Pose,
-    ServoCommand,
-    ServoState,
 )
+from shared.recording import RUN_STREAMS, run_log_from_samples
 
 log = logging.getLogger("flipper.demo")
 
@@ -87,17 +83,13 @@ def wire_env(port: int) -> dict[str, str]:
 class RunRecorder:
     """Records the run's streams; the callbacks only append (bytes, receive time)."""
 
-    KEYS = ("pose", "command", "state", "status")
-
     def __init__(self, session: Any, keys: Keys) -> None:
         self._lock = threading.Lock()
-        self.raw: dict[str, list[tuple[float, bytes]]] = {k: [] for k in self.KEYS}
+        self.raw: dict[str, list[tuple[float, bytes]]] = {k: [] for k in RUN_STREAMS}
         self.t0 = time.monotonic()
         self._subs = [
-            session.declare_subscriber(keys.tracker_pose, self._cb("pose")),
-            session.declare_subscriber(keys.servo_command, self._cb("command")),
-            session.declare_subscriber(keys.servo_state, self._cb("state")),
-            session.declare_subscriber(keys.follower_status, self._cb("status")),
+            session.declare_subscriber(keys.prefix + "/" + suffix, self._cb(suffix))
+            for suffix in RUN_STREAMS
         ]
 
     def _cb(self, name: str) -> Any:
@@ -121,44 +113,9 @@ class RunRecorder:
 
     def run_log(self) -> Any:
         """The recorded streams as a ``shared.run_report.RunLog`` (bad messages skipped)."""
-        from shared.run_report import RunLog
-
         with self._lock:
             raw = {k: list(v) for k, v in self.raw.items()}
-        t0 = self.t0
-
-        def dec(name: str, kind: Any) -> list[tuple[float, Any]]:
-            out = []
-            for t, data in raw[name]:
-                try:
-                    out.append((t - t0, decode(data, kind)))
-                except MessageError:
-                    continue
-            return out
-
-        poses = dec("pose", Pose)
-        cmds = dec("command", ServoCommand)
-        states = dec("state", ServoState)
-        stats = dec("status", FollowerStatus)
-        return RunLog(
-            pose_t=np.array([t for t, _ in poses], dtype=np.float64),
-            pose_position=np.array([m.position for _, m in poses]).reshape(-1, 3),
-            pose_quaternion=np.array([m.orientation for _, m in poses]).reshape(-1, 4),
-            pose_valid=np.array([m.valid for _, m in poses], dtype=bool),
-            command_t=np.array([t for t, _ in cmds], dtype=np.float64),
-            command_track_left=np.array([m.track_left for _, m in cmds], dtype=np.float64),
-            command_track_right=np.array([m.track_right for _, m in cmds], dtype=np.float64),
-            command_flippers=np.array([m.flippers() for _, m in cmds]).reshape(-1, 4),
-            state_t=np.array([t for t, _ in states], dtype=np.float64),
-            state_track_left=np.array([m.track_left for _, m in states], dtype=np.float64),
-            state_track_right=np.array([m.track_right for _, m in states], dtype=np.float64),
-            state_flippers=np.array([m.flippers() for _, m in states]).reshape(-1, 4),
-            status_t=np.array([t for t, _ in stats], dtype=np.float64),
-            status_state=tuple(m.state for _, m in stats),
-            status_target_index=np.array([m.target_index for _, m in stats], dtype=np.int64),
-            status_progress=np.array([m.progress for _, m in stats], dtype=np.float64),
-            status_reason=tuple(m.reason for _, m in stats),
-        )
+        return run_log_from_samples(raw, self.t0)
 
 
 def run_demo(
@@ -186,6 +143,7 @@ def run_demo(
     port = free_port()
     env = local_env(
         port,
+        recorder={"directory": str(out / "recording")},
         mapper={"map": scenario, "start": list(start), "goal": list(goal)},
         sim={
             "map": scenario,
@@ -260,6 +218,7 @@ def run_demo(
             "final_status": last.model_dump(mode="json", by_alias=True) if last else None,
             "host_stalls": [[s.start - t0, s.duration] for s in stalls],
             "stopped_by_host_stall": bool(blamed),
+            "recording": str(out / "recording" / f"{ex.run_id}.mcap"),
         },
         save_log=True,
     )

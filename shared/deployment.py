@@ -48,6 +48,7 @@ SERVICE_NAMES = (
     "follower",
     "servo_driver",
     "sim",
+    "recorder",
 )
 OPERATOR = "operator"
 # who authenticates to the router: every service by its name, and the operator's tools
@@ -283,6 +284,21 @@ class SecuritySettings(_Section):
         return self
 
 
+class RecorderConfig(_Section):
+    """The run recorder (``flipper-recorder``): one MCAP file per run."""
+
+    directory: str = Field("runs", description="where the recordings go (created if missing)")
+    queue: int = Field(
+        50_000,
+        ge=100,
+        description="samples waiting to be written at most; beyond: dropped, counted",
+    )
+    flush_period: float = Field(
+        0.5, gt=0, le=5.0, description="s between flushes: a killed recorder loses at most this"
+    )
+    tail: float = Field(1.0, ge=0, description="s recorded after the run's done / stopped")
+
+
 class DeploymentConfig(_Section):
     zenoh: ZenohSettings = ZenohSettings()
     security: SecuritySettings = SecuritySettings()
@@ -292,6 +308,7 @@ class DeploymentConfig(_Section):
     follower: FollowerConfig = FollowerConfig()
     servo_driver: ServoDriverConfig = ServoDriverConfig()
     sim: SimConfig = SimConfig()
+    recorder: RecorderConfig = RecorderConfig()
 
     @model_validator(mode="after")
     def _secure_topology(self) -> DeploymentConfig:

@@ -57,6 +57,10 @@ class Keys:
         return self._k("follower/status")
 
     @property
+    def follower_plan(self) -> str:
+        return self._k("follower/plan")
+
+    @property
     def sim_mocap(self) -> str:
         return self._k("sim/mocap")
 

@@ -43,6 +43,7 @@ __all__ = [
     "EXECUTE_ERRORS",
     "FOLLOWER_STATES",
     "MESSAGE_TYPES",
+    "RunPlan",
 ]
 
 ERROR_CODES = (
@@ -317,6 +318,15 @@ class ExecuteReply(Message):
     run_id: str = Field(description="identifies this run in follower/status")
 
 
+class RunPlan(Message):
+    """``follower/plan``: the plan a run follows, put once when the run is accepted (before
+    its first status), so a recorder keeps it beside the run's streams."""
+
+    SCHEMA: ClassVar[str] = "flipper.run_plan/1"
+    run_id: str = Field(min_length=1, description="the run, as in follower/status")
+    plan: dict[str, Any] = Field(description="the plan document (docs/plan-format.md)")
+
+
 class StopRequest(Message):
     """``follower/stop``: stop now; the follower stays stopped until the next execute."""
 
@@ -387,6 +397,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     ServoState,
     ExecuteRequest,
     ExecuteReply,
+    RunPlan,
     StopRequest,
     FollowerStatus,
     SimJointsCommand,

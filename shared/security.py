@@ -131,6 +131,7 @@ DATA_KEYS = (
     "servo/state",
     "follower/stop",
     "follower/status",
+    "follower/plan",
 )
 SIM_KEYS = ("sim/mocap", "sim/joints/command", "sim/joints/state")
 READ_QUERY_KEYS = ("plan", "map/elevation", "map/inflated")
@@ -168,7 +169,7 @@ SERVICE_USE: dict[str, Use] = {
     "tracker_bridge": Use(puts=("tracker/pose",), sim_subscribes=("sim/mocap",)),
     "follower": Use(
         # follower/stop: the follower may stop itself (the contract); it does not today
-        puts=("servo/command", "follower/status", "follower/stop"),
+        puts=("servo/command", "follower/status", "follower/stop", "follower/plan"),
         subscribes=("tracker/pose", "servo/state", "follower/stop"),
         queries=("plan", "map/elevation"),
         answers=("follower/execute",),
@@ -180,6 +181,8 @@ SERVICE_USE: dict[str, Use] = {
         sim_subscribes=("sim/joints/state",),
     ),
     "sim": Use(sim_puts=("sim/mocap", "sim/joints/state"), sim_subscribes=("sim/joints/command",)),
+    # every data key of the contract, and the sim's where they exist
+    "recorder": Use(subscribes=DATA_KEYS, sim_subscribes=SIM_KEYS),
     # flipper execute/stop/status/map patch, the launcher (liveliness), flipper demo's
     # recorder (tracker/pose, servo/command, servo/state, follower/status)
     OPERATOR: Use(

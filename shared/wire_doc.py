@@ -27,6 +27,12 @@ KEYS: list[tuple[str, str, str, str]] = [
     ("follower/execute", "ExecuteRequest -> ExecuteReply or ErrorReply", "queryable", "follower"),
     ("follower/stop", "StopRequest", "put (BLOCK)", "operator (or the follower)"),
     ("follower/status", "FollowerStatus", "put on change and at 10 Hz (1 Hz idle)", "follower"),
+    (
+        "follower/plan",
+        "RunPlan",
+        "put (BLOCK) once per accepted run, before its status",
+        "follower",
+    ),
     ("sim/mocap", "Pose", "put, 100 Hz (sim only)", "sim"),
     ("sim/joints/command", "SimJointsCommand", "put (sim only)", "servo driver (sim backend)"),
     ("sim/joints/state", "SimJointsState", "put, 100 Hz (sim only)", "sim"),

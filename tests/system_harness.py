@@ -36,8 +36,19 @@ COMMANDS = {
     "tracker_bridge": "flipper-tracker-bridge",
     "servo_driver": "flipper-servo-driver",
     "follower": "flipper-follower",
+    "recorder": "flipper-recorder",
 }
 OUTPUT_ON_FAILURE = 20_000  # characters of the services' output shown when a test fails
+ALL_WITH_RECORDER = (
+    "router",
+    "recorder",
+    "sim",
+    "mapper",
+    "planner",
+    "tracker_bridge",
+    "servo_driver",
+    "follower",
+)
 ALL = ("router", "sim", "mapper", "planner", "tracker_bridge", "servo_driver", "follower")
 
 

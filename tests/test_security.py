@@ -73,7 +73,16 @@ ASKERS: dict[str, set[str]] = {
     "map/inflated": set(IDENTITIES),
     "follower/execute": {"operator"},
 }
-SERVICES = ("router", "mapper", "planner", "tracker_bridge", "follower", "servo_driver", "sim")
+SERVICES = (
+    "router",
+    "mapper",
+    "planner",
+    "tracker_bridge",
+    "follower",
+    "servo_driver",
+    "sim",
+    "recorder",
+)
 TRIES = 5  # denied attempts per identity, per way of sending, per key
 
 

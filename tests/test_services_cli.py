@@ -124,6 +124,7 @@ def test_compose_files_name_real_commands() -> None:
         "tracker_bridge",
         "servo_driver",
         "follower",
+        "recorder",
     }
     for name, svc in dc["services"].items():
         cmd = svc["command"]

@@ -59,6 +59,7 @@ from shared.messages import (
     MapMessage,
     PlanReply,
     Pose,
+    RunPlan,
     ServoCommand,
     ServoState,
     StopRequest,
@@ -224,6 +225,12 @@ class Follower:
         if self.servo_sample() is None:
             raise _ExecuteError("precondition", "no servo state (servo driver down?)")
         run = Run(secrets.token_hex(6), plan, initial_state(time.monotonic()))
+        # the plan goes out before the run's first status, so a recorder files it first
+        self.ctx.session.put(
+            self.ctx.keys.follower_plan,
+            encode(RunPlan(run_id=run.run_id, plan=dict(doc))),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
         with self.lock:
             if self.busy_locked():
                 raise _ExecuteError("busy", "a run is in progress (stop it first)")

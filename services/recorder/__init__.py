@@ -1,0 +1,1 @@
+"""The run recorder service (flipper-recorder)."""
