@@ -136,3 +136,22 @@ def test_run_log_skips_what_is_not_a_valid_message() -> None:
     assert log.pose_t.tolist() == pytest.approx([0.0, 0.02])
     assert log.status_state == ("following",)
     assert log.command_t.size == 0
+
+
+def test_flipper_report_on_a_bad_file_exits_2_and_writes_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from shared.cli import main
+
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"junk")
+    out = tmp_path / "report"
+    assert main(["report", str(bad), "--out", str(out)]) == 2
+    assert "bad.mcap" in capsys.readouterr().err
+    assert not out.exists()
+    # a recording without a plan (the recorder was killed before the run began)
+    w = RunFileWriter(tmp_path / "noplan.mcap", {"run_id": "x"}, "{}")
+    w.close({})
+    assert main(["report", str(tmp_path / "noplan.mcap"), "--out", str(out)]) == 2
+    assert "no follower/plan" in capsys.readouterr().err
+    assert not out.exists()
