@@ -209,6 +209,12 @@ class SimConfig(_Section):
     track_slip: float = Field(0.0, ge=0, lt=1, description="fraction of track speed lost")
     flipper_speed_max: float = Field(4.8, gt=0, description="rad/s the flipper motors turn at most")
     track_time_constant: float = Field(0.02, ge=0, description="s, first-order track speed lag")
+    motor_watchdog: float = Field(
+        0.1,
+        gt=0,
+        description="s without sim/joints/command: the simulated motors stop their tracks, as "
+        "the XM430s' Bus Watchdog does (the dynamixel backend's bus_watchdog, 100 ms)",
+    )
     seed: int = 0
     wire: bool = Field(
         False,

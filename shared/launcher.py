@@ -216,6 +216,22 @@ class Launcher:
             self.stop()
             raise
 
+    def restart(self, name: str) -> None:
+        """Start ``name`` again after it exited (or was killed), in its place in the stop
+        order, and wait until it is up (its liveliness token is seen)."""
+        for i, c in enumerate(self.children):
+            if c.spec.name != name:
+                continue
+            if c.proc.poll() is None:
+                raise LaunchError(f"{name} is still running (pid {c.proc.pid})")
+            c.reader.join(timeout=2)
+            child = self._start(c.spec)
+            self.children[i] = child
+            self._wait_ready(child)
+            log.info("%s is up again (pid %d)", name, child.proc.pid)
+            return
+        raise LaunchError(f"{name} is not a service of this launch")
+
     def dead(self) -> list[tuple[str, int]]:
         """(name, exit code) of every child that has exited."""
         return [

@@ -251,12 +251,17 @@ def _assert_all_well(st: Stack) -> None:
     ):
         assert st.alive(name), name
     k = st.keys
-    for key, rate in ((k.tracker_pose, 50), (k.servo_state, 25), (k.follower_status, 0.5)):
-        col = Collector(st.session, key)
-        try:
-            t0 = time.monotonic()
-            time.sleep(1.0)
-            n = len(col.snapshot())
-        finally:
-            col.close()
-        assert n >= rate * (time.monotonic() - t0) * 0.5, f"{key}: {n} messages in 1 s"
+    # all three streams at once over 2.5 s: the idle follower's status comes at 1 Hz
+    window = 2.5
+    rates = {k.tracker_pose: 100.0, k.servo_state: 50.0, k.follower_status: 1.0}
+    cols = {key: Collector(st.session, key) for key in rates}
+    try:
+        t0 = time.monotonic()
+        time.sleep(window)
+        counts = {key: len(c.snapshot()) for key, c in cols.items()}
+        elapsed = time.monotonic() - t0
+    finally:
+        for c in cols.values():
+            c.close()
+    for key, rate in rates.items():
+        assert counts[key] >= 0.5 * rate * elapsed, f"{key}: {counts[key]} in {elapsed:.1f} s"

@@ -180,7 +180,16 @@ class Follower:
         try:
             reply = self._execute(query)
         except _ExecuteError as exc:
-            log.warning("execute refused: %s: %s", exc.code, exc.message)
+            # rate limited per code: a flood of bad queries cannot flood the log (each one
+            # still gets its error reply)
+            log_limited(
+                log,
+                f"execute-{exc.code}",
+                logging.WARNING,
+                "execute refused: %s: %s",
+                exc.code,
+                exc.message,
+            )
             query.reply_err(encode(ErrorReply(error=exc.code, message=exc.message)))
             return
         query.reply(self.ctx.keys.follower_execute, encode(reply))

@@ -8,11 +8,11 @@ Two threads:
   streams keep the clock's period whatever a world step costs;
 - the world, stepped as often (by the real time elapsed, at most ``MAX_STEP`` at once): takes
   the latest ``sim/joints/command`` from the servo driver's ``sim`` backend (none, or none for
-  ``COMMAND_TIMEOUT``: zero track speed, flippers held), integrates the track speeds into
-  motion over the terrain, moves the flippers at the motors' speed, and solves the robot's own
-  quasi-static rest pose for those flipper angles (``services.sim.world``; never the planner's
-  configuration). A step that takes long (the robot tipping over an edge) delays the world,
-  not the streams, and is logged.
+  ``[sim] motor_watchdog``, 100 ms: zero track speed, flippers held), integrates the track
+  speeds into motion over the terrain, moves the flippers at the motors' speed, and solves the
+  robot's own quasi-static rest pose for those flipper angles (``services.sim.world``; never
+  the planner's configuration). A step that takes long (the robot tipping over an edge)
+  delays the world, not the streams, and is logged.
 
 When the robot leaves the map, the world stops moving and the mocap reports ``valid: false``
 (tracking lost), which the rest of the system must treat as a fault.
@@ -126,7 +126,9 @@ def _body(ctx: ServiceContext) -> None:
     sys.setswitchinterval(SWITCH_INTERVAL)
     state = _Shared(world)
     natnet = _natnet_server(ctx.cfg) if sc.wire else None
-    motors: MotorLink = BusMotors(robot, sc.wire_port) if sc.wire else ZenohMotors(commands)
+    motors: MotorLink = (
+        BusMotors(robot, sc.wire_port) if sc.wire else ZenohMotors(commands, sc.motor_watchdog)
+    )
     clock = threading.Thread(
         target=_publish_on_ticks,
         args=(ctx, state, mocap, pub_mocap, pub_joints, 1.0 / sc.rate, natnet),

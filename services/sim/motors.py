@@ -31,7 +31,6 @@ log = logging.getLogger("flipper.sim")
 
 FloatArray = NDArray[np.float64]
 
-COMMAND_TIMEOUT = 0.2  # s: motor commands older than this no longer drive the tracks
 SIM_VOLTAGE = 12.0  # V
 SIM_TEMPERATURE = 30.0  # deg C
 
@@ -54,8 +53,10 @@ class MotorLink(Protocol):
 class ZenohMotors:
     """Commands from ``sim/joints/command`` (latest value)."""
 
-    def __init__(self, commands: LatestValue) -> None:
+    def __init__(self, commands: LatestValue, watchdog: float) -> None:
+        """``watchdog``: s after the last command at which the tracks stop by themselves."""
         self._commands = commands
+        self._watchdog = watchdog
         self._seen = 0
         self._cmd: SimJointsCommand | None = None
         self._t = -math.inf
@@ -73,7 +74,7 @@ class ZenohMotors:
         if c is None:
             return MotorCommand(0.0, 0.0, None)
         fl = np.array([c.alpha_l, c.alpha_r, c.beta_l, c.beta_r])
-        if now - self._t > COMMAND_TIMEOUT or not c.torque_enabled:
+        if now - self._t > self._watchdog or not c.torque_enabled:
             return MotorCommand(0.0, 0.0, fl)
         return MotorCommand(c.track_left, c.track_right, fl)
 
