@@ -83,7 +83,7 @@ def _col_range(
     return max(lo, c0 - w), min(hi, c0 + w)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def segment_gaps_kernel(
     d: np.ndarray,
     h: float,
@@ -235,7 +235,7 @@ def segment_gaps_kernel(
             touch_xy[i, 1, 1] = ay
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def tilted_first_contact_kernel(
     d: np.ndarray,
     h: float,
@@ -386,7 +386,7 @@ def tilted_first_contact_kernel(
         out[i] = best
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def roll_first_contact_kernel(
     d: np.ndarray,
     h: float,

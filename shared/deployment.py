@@ -182,6 +182,11 @@ class FollowerConfig(_Section):
     plan_timeout: float = Field(
         600.0, gt=0, description="s to wait for the planner (execute request)"
     )
+    replan_on_block: bool = Field(
+        True,
+        description="when a changed map blocks the path ahead (the run stops at once): ask the "
+        "planner for a new plan from the configuration just passed and follow it",
+    )
 
 
 class ServoDriverConfig(_Section):

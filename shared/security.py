@@ -170,7 +170,7 @@ SERVICE_USE: dict[str, Use] = {
     "follower": Use(
         # follower/stop: the follower may stop itself (the contract); it does not today
         puts=("servo/command", "follower/status", "follower/stop", "follower/plan"),
-        subscribes=("tracker/pose", "servo/state", "follower/stop"),
+        subscribes=("tracker/pose", "servo/state", "follower/stop", "map/inflated"),
         queries=("plan", "map/elevation"),
         answers=("follower/execute",),
     ),

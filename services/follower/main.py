@@ -25,7 +25,7 @@ import math
 import secrets
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -49,15 +49,22 @@ from services.follower.control import (
     progress,
     stop,
 )
+from services.follower.path_watch import Blocked, first_blocked
 from shared.codec import MessageError, decode, encode
+from shared.contact import warm_up
 from shared.deployment import DeploymentConfig
+from shared.elevation import MapError
+from shared.kinematics import OX, OY
+from shared.map_wire import map_from_message
 from shared.messages import (
     ErrorReply,
     ExecuteReply,
     ExecuteRequest,
     FollowerStatus,
+    InflatedMapMessage,
     MapMessage,
     PlanReply,
+    PlanRequest,
     Pose,
     RunPlan,
     ServoCommand,
@@ -65,6 +72,7 @@ from shared.messages import (
     StopRequest,
 )
 from shared.plan_io import PlanFileError, validate_plan
+from shared.planner_config import PlannerConfig
 from shared.robot import RobotFileError, RobotModel, load_robot, robot_from_dict
 from shared.service import (
     LatestValue,
@@ -79,6 +87,8 @@ log = logging.getLogger("flipper.follower")
 
 IDLE_STATUS_PERIOD = 1.0
 START_POSE_MAX_AGE = 0.5  # s: a pose older than this cannot vouch for the start
+REPLAN_STOP_WAIT = 1.0  # s the map watch waits for the loop to stop a blocked run
+PATH_CHECK = PlannerConfig()  # the planner's clearance tolerance, for the path watch
 
 
 class _ExecuteError(Exception):
@@ -93,6 +103,16 @@ class Run:
     run_id: str
     plan: FollowPlan
     state: FollowerState
+    doc: dict[str, Any] = field(default_factory=dict)  # the plan document
+
+
+@dataclass(frozen=True)
+class PathBlock:
+    """A changed map rules out a configuration still ahead of run ``run_id``."""
+
+    run_id: str
+    blocked: Blocked
+    seq: int
 
 
 class Follower:
@@ -105,6 +125,8 @@ class Follower:
         self.lock = threading.Lock()
         self.run: Run | None = None
         self.pending: Run | None = None
+        self.block: PathBlock | None = None  # set by the map watch, read by the loop
+        self.maps = LatestValue()
         self.poses = LatestValue()
         self.servo = LatestValue()
         self.stops = SampleQueue(16)
@@ -204,6 +226,11 @@ class Follower:
         if self.busy():
             raise _ExecuteError("busy", "a run is in progress (stop it first)")
         doc = req.plan if req.plan is not None else self._plan_from_planner(req)
+        return self.accept(doc)
+
+    def accept(self, doc: dict[str, Any]) -> ExecuteReply:
+        """Check a plan document against the live robot, map and pose; start it as the next
+        run (the operator's execute and the replan after a blocked path both come here)."""
         try:
             doc = validate_plan(doc)
             plan = follow_plan_from_doc(doc)
@@ -233,7 +260,7 @@ class Follower:
             raise _ExecuteError("precondition", why)
         if self.servo_sample() is None:
             raise _ExecuteError("precondition", "no servo state (servo driver down?)")
-        run = Run(secrets.token_hex(6), plan, initial_state(time.monotonic()))
+        run = Run(secrets.token_hex(6), plan, initial_state(time.monotonic()), dict(doc))
         # the plan goes out before the run's first status, so a recorder files it first
         self.ctx.session.put(
             self.ctx.keys.follower_plan,
@@ -246,6 +273,90 @@ class Follower:
             self.pending = run
         log.info("run %s accepted: %d configurations", run.run_id, plan.size)
         return ExecuteReply(configurations=plan.size, run_id=run.run_id)
+
+    # --- a changed map during a run ----------------------------------------------------------
+    def watch_maps(self) -> None:
+        """The map-watch thread: each new ``map/inflated`` during a run is checked against the
+        rest of the run's path (``path_watch.first_blocked``); a blocked path is handed to the
+        loop (which stops the run at once) and, with ``replan_on_block``, a new plan from the
+        configuration just passed is asked for and started like an operator's execute."""
+        seen = 0
+        while not self.ctx.stop.is_set():
+            item = self.maps.wait_newer(seen, 0.2)
+            if item is None:
+                continue
+            seen = item.count
+            run = self.run
+            if run is None or run.state.phase not in ACTIVE_PHASES:
+                continue
+            try:
+                msg = decode(item.payload, InflatedMapMessage)
+                inflated = map_from_message(msg)
+            except (MessageError, MapError) as exc:
+                log_limited(log, "map", logging.WARNING, "map/inflated ignored: %s", exc)
+                continue
+            if msg.sha256 == run.doc.get("map", {}).get("sha256"):
+                continue  # the map the plan was made on
+            t0 = time.perf_counter()
+            b = first_blocked(
+                run.plan.configurations, run.state.target_index, inflated, self.robot, PATH_CHECK
+            )
+            took = time.perf_counter() - t0
+            if b is None:
+                log.info(
+                    "map seq %d: the rest of run %s is still clear (%.0f ms)",
+                    msg.seq,
+                    run.run_id,
+                    took * 1e3,
+                )
+                continue
+            log.warning(
+                "map seq %d: configuration %d of run %s fails %s (%.3f m) (%.0f ms)",
+                msg.seq,
+                b.index,
+                run.run_id,
+                b.check,
+                b.clearance,
+                took * 1e3,
+            )
+            self.block = PathBlock(run.run_id, b, msg.seq)
+            if self.cfg.replan_on_block:
+                self._replan(run)
+
+    def _replan(self, run: Run) -> None:
+        """Ask for a new plan from the configuration the stopped run passed last; start it."""
+        deadline = time.monotonic() + REPLAN_STOP_WAIT
+        while run.state.phase in ACTIVE_PHASES and time.monotonic() < deadline:
+            time.sleep(0.01)  # the loop stops the run at its next step
+        if run.state.phase in ACTIVE_PHASES:
+            log.error("run %s: not stopped after its path was blocked; not replanning", run.run_id)
+            return
+        i = max(run.state.target_index - 1, 0)
+        q0 = run.plan.configurations[i]
+        start = (float(q0[OX]), float(q0[OY]))
+        doc = run.doc
+        req = PlanRequest(
+            start=start,
+            goal=(float(doc["goal"][0]), float(doc["goal"][1])),
+            step=float(doc["step"]),
+            start_configuration=[float(v) for v in q0],
+        )
+        try:
+            reply = self.accept(self._plan_from_planner(ExecuteRequest(request=req)))
+        except _ExecuteError as exc:
+            log.warning(
+                "run %s: no new plan after the blocked path: %s: %s",
+                run.run_id,
+                exc.code,
+                exc.message,
+            )
+            return
+        log.warning(
+            "run %s: path blocked; replanned from configuration %d as run %s",
+            run.run_id,
+            i,
+            reply.run_id,
+        )
 
     def busy_locked(self) -> bool:
         if self.pending is not None:
@@ -336,7 +447,10 @@ def _body(ctx: ServiceContext) -> None:
         ctx.session.declare_subscriber(k.tracker_pose, f.poses.callback),
         ctx.session.declare_subscriber(k.servo_state, f.servo.callback),
         ctx.session.declare_subscriber(k.follower_stop, f.stops.callback),
+        ctx.session.declare_subscriber(k.map_inflated, f.maps.callback),
     ]
+    watch = threading.Thread(target=f.watch_maps, name="map-watch", daemon=True)
+    watch.start()
     pub_cmd = ctx.session.declare_publisher(k.servo_command, express=True)
     pub_status = ctx.session.declare_publisher(
         k.follower_status, congestion_control=zenoh.CongestionControl.BLOCK
@@ -368,6 +482,8 @@ def _body(ctx: ServiceContext) -> None:
         last_phase = run.state.phase if run is not None else "idle"
 
     try:
+        # the path watch's clearance kernels, compiled or loaded now rather than mid-run
+        ctx.log.info("path-check kernels ready in %.2f s", warm_up())
         publish_status(None)
         ctx.ready()
         while not ctx.stop.is_set():
@@ -400,6 +516,23 @@ def _body(ctx: ServiceContext) -> None:
                     ctx.log.warning("run %s %s", run.run_id, run.state.stop_reason)
                     send(hold_command(run.state))
                     publish_status(run)
+            # a changed map rules out the path ahead (the map watch found it)
+            block = f.block
+            if (
+                block is not None
+                and run is not None
+                and block.run_id == run.run_id
+                and run.state.phase in ACTIVE_PHASES
+            ):
+                b = block.blocked
+                run.state = stop(
+                    run.state,
+                    f"path_blocked: configuration {b.index} (s = {run.plan.s[b.index]:.3f} m) "
+                    f"fails {b.check} on the changed map (seq {block.seq})",
+                )
+                ctx.log.warning("run %s stopped: %s", run.run_id, run.state.stop_reason)
+                send(hold_command(run.state))
+                publish_status(run)
             if item is not None:
                 seen = item.count
                 try:
