@@ -182,11 +182,25 @@ class FollowerConfig(_Section):
     plan_timeout: float = Field(
         600.0, gt=0, description="s to wait for the planner (execute request)"
     )
+    stop_on_link_loss: tuple[str, ...] = Field(
+        (),
+        description="services (by name) whose loss, seen by their liveliness token, stops a "
+        "run and refuses a new one: on the robot, the base station's across the radio link "
+        '(e.g. ["planner"]); the robot\'s own loop never needs them',
+    )
     replan_on_block: bool = Field(
         True,
         description="when a changed map blocks the path ahead (the run stops at once): ask the "
         "planner for a new plan from the configuration just passed and follow it",
     )
+
+    @field_validator("stop_on_link_loss")
+    @classmethod
+    def _known_services(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        unknown = [n for n in v if n not in SERVICE_NAMES]
+        if unknown:
+            raise ValueError(f"unknown service(s) {unknown} (one of {', '.join(SERVICE_NAMES)})")
+        return v
 
 
 class ServoDriverConfig(_Section):

@@ -173,6 +173,7 @@ SERVICE_USE: dict[str, Use] = {
         subscribes=("tracker/pose", "servo/state", "follower/stop", "map/inflated"),
         queries=("plan", "map/elevation"),
         answers=("follower/execute",),
+        reads_liveliness=True,  # stop_on_link_loss
     ),
     "servo_driver": Use(
         puts=("servo/state",),

@@ -134,6 +134,17 @@ def test_compose_files_name_real_commands() -> None:
     assert "pip install" in docker
     # the deployment file the images use is valid
     load_deployment(ROOT / "compose" / "hosts.toml", environ={})
+    # the two-host deployment: each side's launch spec and deployment file
+    for side in ("robot", "base"):
+        spec, cfg = load_spec(ROOT / "compose" / f"{side}.launch.toml")
+        assert [s.name for s in spec.services][0] == "router"
+        assert all(s.command[0] in scripts for s in spec.services)
+        assert cfg is not None
+        dep = load_deployment(cfg, environ={})
+        assert dep.zenoh.mode == "client"
+    robot = load_deployment(ROOT / "compose" / "robot.toml", environ={})
+    assert robot.follower.stop_on_link_loss == ("planner",)
+    assert load_deployment(ROOT / "compose" / "base.toml", environ={}).zenoh.router_connect
     spec, cfg = load_spec(DEFAULT_SPEC)
     assert [s.name for s in spec.services][0] == "router"
     assert all(s.command[0] in scripts for s in spec.services)

@@ -28,7 +28,12 @@ from tests.test_system_kill import _ended, _execute, _status
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime, pytest.mark.xdist_group("realtime")]
 
-SECTIONS = {"mapper": {"map": "flat"}, "sim": {"map": "flat"}, "follower": {"plan_timeout": 60.0}}
+# pose_timeout with the 2x CI margin (the 50 ms stop is tested in test_system_faults)
+SECTIONS = {
+    "mapper": {"map": "flat"},
+    "sim": {"map": "flat"},
+    "follower": {"plan_timeout": 60.0, "pose_timeout": 0.1},
+}
 BOX_AHEAD = (0.45, 0.55)  # m along +x from the run's start
 BASE_LENGTH = 0.145  # m, the built-in robot's S2 -> S1
 

@@ -115,6 +115,24 @@ class PathBlock:
     seq: int
 
 
+class LinkWatch:
+    """Whether the services a run depends on across the radio link (``[follower]
+    stop_on_link_loss``, e.g. the base station's planner) are up, by their liveliness tokens.
+    The callback only records PUT / DELETE; the loop reads :meth:`missing`."""
+
+    def __init__(self, names: tuple[str, ...]) -> None:
+        self.names = names
+        self._up: dict[str, bool] = {n: False for n in names}
+
+    def callback(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        if name in self._up:
+            self._up[name] = sample.kind != zenoh.SampleKind.DELETE
+
+    def missing(self) -> list[str]:
+        return [n for n in self.names if not self._up[n]]
+
+
 class Follower:
     """The follower's state shared between the loop thread and the execute worker."""
 
@@ -126,6 +144,7 @@ class Follower:
         self.run: Run | None = None
         self.pending: Run | None = None
         self.block: PathBlock | None = None  # set by the map watch, read by the loop
+        self.links = LinkWatch(tuple(self.cfg.stop_on_link_loss))
         self.maps = LatestValue()
         self.poses = LatestValue()
         self.servo = LatestValue()
@@ -260,6 +279,11 @@ class Follower:
             raise _ExecuteError("precondition", why)
         if self.servo_sample() is None:
             raise _ExecuteError("precondition", "no servo state (servo driver down?)")
+        gone = self.links.missing()
+        if gone:
+            raise _ExecuteError(
+                "precondition", f"not reachable (stop_on_link_loss): {', '.join(gone)}"
+            )
         run = Run(secrets.token_hex(6), plan, initial_state(time.monotonic()), dict(doc))
         # the plan goes out before the run's first status, so a recorder files it first
         self.ctx.session.put(
@@ -449,6 +473,10 @@ def _body(ctx: ServiceContext) -> None:
         ctx.session.declare_subscriber(k.follower_stop, f.stops.callback),
         ctx.session.declare_subscriber(k.map_inflated, f.maps.callback),
     ]
+    links = [
+        ctx.session.liveliness().declare_subscriber(k.alive(n), f.links.callback, history=True)
+        for n in f.links.names
+    ]
     watch = threading.Thread(target=f.watch_maps, name="map-watch", daemon=True)
     watch.start()
     pub_cmd = ctx.session.declare_publisher(k.servo_command, express=True)
@@ -516,6 +544,15 @@ def _body(ctx: ServiceContext) -> None:
                     ctx.log.warning("run %s %s", run.run_id, run.state.stop_reason)
                     send(hold_command(run.state))
                     publish_status(run)
+            # the link to a service the run depends on is gone (its liveliness token)
+            gone = f.links.missing() if run is not None else []
+            if gone and run is not None and run.state.phase in ACTIVE_PHASES:
+                run.state = stop(
+                    run.state, f"link_lost: {', '.join(gone)} gone (liveliness; stop_on_link_loss)"
+                )
+                ctx.log.warning("run %s stopped: %s", run.run_id, run.state.stop_reason)
+                send(hold_command(run.state))
+                publish_status(run)
             # a changed map rules out the path ahead (the map watch found it)
             block = f.block
             if (
@@ -597,6 +634,8 @@ def _body(ctx: ServiceContext) -> None:
             send(hold_command(run.state))
             publish_status(run)
         server.close()
+        for s in links:
+            s.undeclare()
         for s in subs:
             s.undeclare()
 
