@@ -36,6 +36,7 @@ plan: bootstrap
 # on an otherwise idle machine, so a planner test on the other core cannot starve them.
 # Both phases always run; the target fails if either does.
 test: bootstrap
+	@scripts/system_deps.sh
 	$(BIN)/ruff check $(LINT_PATHS) && $(BIN)/mypy $(TYPE_PATHS)
 	@status=0; \
 	$(BIN)/pytest -q -n 2 --dist loadgroup -m "not realtime" || status=1; \
