@@ -167,10 +167,7 @@ def segment_gaps(grid: Grid, a: FloatArray, b: FloatArray, eps: float) -> Segmen
     touch_xy = np.empty((n, 2, 2))
     touch = np.empty(n, bool)
     segment_gaps_kernel(
-        _grid_d(grid),
-        float(grid.resolution),
-        float(grid.origin[0]),
-        float(grid.origin[1]),
+        *_grid_args(grid),
         a,
         b,
         float(eps),
@@ -183,12 +180,13 @@ def segment_gaps(grid: Grid, a: FloatArray, b: FloatArray, eps: float) -> Segmen
     return SegmentGaps(min_gap, unknown, outside, touch_xy, np.stack([touch, touch], axis=1))
 
 
-def _grid_d(grid: Grid) -> FloatArray:
-    """The grid's heights as a read-only C-contiguous float64 view (a copy only when not
-    already so): always the same array type, so each kernel is compiled once."""
+def _grid_args(grid: Grid) -> tuple[FloatArray, float, float, float]:
+    """The kernels' first four arguments: the heights as a read-only C-contiguous float64
+    view (a copy only when not already so: always the same array type, so each kernel is
+    compiled once), the resolution and the origin."""
     d = np.ascontiguousarray(grid.d, dtype=np.float64).view()
     d.flags.writeable = False
-    return d
+    return d, float(grid.resolution), float(grid.origin[0]), float(grid.origin[1])
 
 
 def _owned(x: FloatArray, shape: tuple[int, ...]) -> FloatArray:
@@ -303,10 +301,7 @@ def roll_first_contact(
     up = _owned(np.asarray(upper, np.float64).reshape(-1), (n,))
     out = np.empty(n)
     roll_first_contact_kernel(
-        _grid_d(grid),
-        float(grid.resolution),
-        float(grid.origin[0]),
-        float(grid.origin[1]),
+        *_grid_args(grid),
         p,
         u,
         v,
@@ -431,10 +426,7 @@ def tilted_first_contact(
     n = p.shape[0]
     out = np.empty(n)
     tilted_first_contact_kernel(
-        _grid_d(grid),
-        float(grid.resolution),
-        float(grid.origin[0]),
-        float(grid.origin[1]),
+        *_grid_args(grid),
         p,
         _owned(e1, (n, 3)),
         _owned(e2, (n, 3)),

@@ -41,7 +41,7 @@ from shared.messages import (
     ServoState,
     StopRequest,
 )
-from tests.system_harness import Collector, Stack, stack, wait_for
+from tests.system_harness import ALL, Collector, Stack, stack, wait_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime, pytest.mark.xdist_group("realtime")]
 
@@ -240,15 +240,7 @@ def test_the_flood_was_logged_rate_limited(live: tuple[Stack, dict[str, bytes]])
 def _assert_all_well(st: Stack) -> None:
     assert st.launcher.dead() == [], st.launcher.dead()
     assert "Traceback" not in st.output.text()
-    for name in (
-        "router",
-        "sim",
-        "mapper",
-        "planner",
-        "tracker_bridge",
-        "servo_driver",
-        "follower",
-    ):
+    for name in ALL:
         assert st.alive(name), name
     k = st.keys
     # all three streams at once over 2.5 s: the idle follower's status comes at 1 Hz
