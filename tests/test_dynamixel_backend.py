@@ -450,3 +450,22 @@ def test_is_a_servo_backend(be: DynamixelBackend) -> None:
 def test_read_before_connect_is_an_error(bus: XM430Bus) -> None:
     with pytest.raises(RuntimeError, match="connect"):
         _backend(bus.port).read(time.monotonic())
+
+
+def test_a_lost_status_packet_during_setup_is_written_again(link: Path) -> None:
+    """A ping or write whose reply is lost (noise on the bus, or a loaded host in CI) is sent
+    again: connect succeeds and the registers hold their values; with no retries it fails,
+    naming the servo."""
+    with XM430Bus(link=link, motion="external") as bus:
+        bus.drop_next_replies(4, 2)  # its ping's reply and its first write's
+        b = _backend(bus.port)
+        b.connect()
+        try:
+            assert bus.register(4, "bus_watchdog") == 5  # 100 ms in 20 ms units
+        finally:
+            b.close()
+        bus.drop_next_replies(4, 1)
+        strict = _backend(bus.port, write_retries=0)
+        with pytest.raises(DynamixelError, match=r"track_left \(id 4\): no answer to ping"):
+            strict.connect()
+        strict.close()

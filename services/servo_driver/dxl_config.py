@@ -11,6 +11,7 @@ Shape (every key optional; the defaults are the authors' robot, HARDWARE.md)::
     reconnect_period = 1.0    # s between attempts to reopen a lost port
     rx_timeout_ms = 10.0      # ms to wait for the status packets of one read
     miss_limit = 3            # consecutive cycles without a valid reply before a joint is faulty
+    write_retries = 2         # a ping or register write sent again when its reply is lost
 
     [servos.track_left]       # track_left, track_right, alpha_l, alpha_r, beta_l, beta_r
     id = 4
@@ -167,6 +168,12 @@ class DynamixelConfig(BaseModel):
     reconnect_period: float = Field(1.0, gt=0, description="s between reconnect attempts")
     rx_timeout_ms: float = Field(10.0, gt=0, le=1000, description="ms to wait for replies")
     miss_limit: int = Field(3, ge=1, le=100, description="missed cycles before a joint fault")
+    write_retries: int = Field(
+        2,
+        ge=0,
+        le=10,
+        description="start-up pings and register writes sent again when no status packet came back",
+    )
 
     @model_validator(mode="before")
     @classmethod

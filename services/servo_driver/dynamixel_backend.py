@@ -437,7 +437,10 @@ class DynamixelBackend:
             )
 
     def _ping(self, j: _Joint) -> str | None:
-        model, result, _ = self._ph.ping(self._port, j.id)
+        for _ in range(self.config.write_retries + 1):  # a lost reply is asked for again
+            model, result, _ = self._ph.ping(self._port, j.id)
+            if result == COMM_SUCCESS:
+                break
         if result != COMM_SUCCESS:
             return f"{j.label()}: no answer to ping ({self._ph.getTxRxResult(result)})"
         if model != j.cfg.model:
@@ -550,7 +553,22 @@ class DynamixelBackend:
     ) -> bool:
         """Write a register and check the status packet; DynamixelError when strict and refused."""
         data = _le(value, size)
-        result, error = self._ph.writeTxRx(self._port, j.id, addr, size, data)
+        # a lost or garbled status packet: the write may or may not have landed, and writing
+        # a register again is harmless, so it is sent again (a refusal is not retried)
+        for attempt in range(self.config.write_retries + 1):
+            result, error = self._ph.writeTxRx(self._port, j.id, addr, size, data)
+            if result == COMM_SUCCESS:
+                break
+            if attempt < self.config.write_retries:
+                log_limited(
+                    log,
+                    f"retry-{j.id}",
+                    logging.INFO,
+                    "%s: writing %s again: %s",
+                    j.label(),
+                    what,
+                    self._txrx(result),
+                )
         problem = None
         if result != COMM_SUCCESS:
             problem = self._txrx(result)

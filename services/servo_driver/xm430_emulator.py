@@ -399,6 +399,7 @@ class XM430Servo:
 @dataclass
 class _Faults:
     drop: bool = False
+    drop_next: int = 0  # this many of the next status packets are lost
     corrupt: bool = False
 
 
@@ -599,6 +600,9 @@ class XM430Bus:
             for dxl_id, frame in self._handle(item_, now):
                 faults = self._faults.get(dxl_id)
                 if faults is not None and faults.drop:
+                    continue
+                if faults is not None and faults.drop_next > 0:
+                    faults.drop_next -= 1
                     continue
                 if faults is not None and faults.corrupt:
                     frame = frame[:-1] + bytes(((frame[-1] ^ 0x5A) & 0xFF,))
@@ -806,6 +810,11 @@ class XM430Bus:
         """The servo stops answering (it still hears and obeys instructions)."""
         with self._lock:
             self._faults.setdefault(dxl_id, _Faults()).drop = on
+
+    def drop_next_replies(self, dxl_id: int, n: int = 1) -> None:
+        """The servo's next ``n`` status packets are lost (it still obeys the instructions)."""
+        with self._lock:
+            self._faults.setdefault(dxl_id, _Faults()).drop_next = n
 
     def corrupt_replies(self, dxl_id: int, on: bool = True) -> None:
         """The servo's status packets arrive with a bad CRC."""
