@@ -428,7 +428,7 @@ def add_demo_command(sub: Any) -> None:
     p.add_argument(
         "--host-stall-retries",
         type=_non_negative_int,
-        default=1,
+        default=2,
         metavar="N",
         help="run again, at most N times, when a run stopped because the whole host froze "
         "(measured by an independent witness process; earlier reports kept in "

@@ -17,6 +17,10 @@ from shared.demo import run_demo_retrying
 pytestmark = [pytest.mark.slow, pytest.mark.realtime, pytest.mark.xdist_group("realtime")]
 
 RATE = 100.0
+# The follower's pose timeout with the 2x CI margin: this VM freezes every process for
+# 25-100 ms every two minutes, and a crossing takes about a minute (the 50 ms stop itself is
+# asserted in test_system_faults); a freeze longer than that, seen by the witness, reruns
+POSE_TIMEOUT_WITH_MARGIN = {"FLIPPER_FOLLOWER__POSE_TIMEOUT": "0.1"}
 
 
 @pytest.mark.parametrize(
@@ -27,7 +31,14 @@ RATE = 100.0
 def test_crosses_in_closed_loop(scenario: str, wire: bool, tmp_path: Path) -> None:
     """wire: the world's servos are an emulated Dynamixel bus on a pty and its mocap a NatNet
     server; the production servo driver (dynamixel-sdk) and tracker bridge (natnet) drive it."""
-    summary = run_demo_retrying(scenario, tmp_path, host_stall_retries=1, live=False, wire=wire)
+    summary = run_demo_retrying(
+        scenario,
+        tmp_path,
+        host_stall_retries=2,
+        live=False,
+        wire=wire,
+        extra_env=POSE_TIMEOUT_WITH_MARGIN,
+    )
     for earlier in summary.get("earlier_attempts", []):
         # a host freeze (every process stalled, seen by an independent witness) stopped an
         # earlier attempt on a timeout, as it must; that attempt's report is kept
