@@ -14,11 +14,27 @@ from pydantic import ValidationError
 
 from shared.messages import Message
 
-__all__ = ["MessageError", "decode", "decode_map", "encode", "encode_map"]
+__all__ = [
+    "MessageError",
+    "decode",
+    "decode_map",
+    "encode",
+    "encode_map",
+    "set_max_message_bytes",
+]
 
 M = TypeVar("M", bound=Message)
 
-MAX_MESSAGE_BYTES = 256 * 1024 * 1024
+MAX_MESSAGE_BYTES = 256 * 1024 * 1024  # the default of [zenoh] max_message_bytes
+_max_bytes = MAX_MESSAGE_BYTES
+
+
+def set_max_message_bytes(n: int) -> None:
+    """The largest payload :func:`decode_map` accepts (a service sets its deployment's)."""
+    global _max_bytes
+    if n < 1:
+        raise ValueError(f"max message bytes must be positive, not {n}")
+    _max_bytes = int(n)
 
 
 class MessageError(ValueError):
@@ -37,8 +53,8 @@ def encode(message: Message) -> bytes:
 
 def decode_map(payload: bytes) -> dict[str, Any]:
     """A msgpack map; :class:`MessageError` for anything else."""
-    if len(payload) > MAX_MESSAGE_BYTES:
-        raise MessageError(f"payload of {len(payload)} bytes is larger than {MAX_MESSAGE_BYTES}")
+    if len(payload) > _max_bytes:
+        raise MessageError(f"payload of {len(payload)} bytes is larger than {_max_bytes}")
     try:
         data = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except (ValueError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as exc:

@@ -87,6 +87,14 @@ class ZenohSettings(_Section):
     lease_ms: int = Field(
         2000, ge=500, description="transport lease (how fast a frozen peer is seen gone)"
     )
+    max_message_bytes: int = Field(
+        256 * 1024 * 1024,
+        ge=1024 * 1024,
+        le=1024 * 1024 * 1024,
+        description="largest message a session takes in (zenoh's transport/link/rx/"
+        "max_message_size: larger ones are dropped before they are assembled) and the codec "
+        "decodes; bounds what one message can cost a service's memory",
+    )
     extra: dict[str, Any] = Field(
         default_factory=dict,
         description="further zenoh configuration, as dotted keys -> JSON values (e.g. TLS)",

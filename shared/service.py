@@ -31,6 +31,7 @@ from typing import Any
 
 import zenoh
 
+from shared.codec import set_max_message_bytes
 from shared.deployment import (
     OPERATOR,
     SERVICE_NAMES,
@@ -162,6 +163,7 @@ def zenoh_config(
     conf.insert_json5("listen/endpoints", json.dumps(list(z.listen if listen is None else listen)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(z.multicast_scouting))
     conf.insert_json5("transport/link/tx/lease", json.dumps(z.lease_ms))
+    conf.insert_json5("transport/link/rx/max_message_size", json.dumps(z.max_message_bytes))
     for key, value in secure.items():
         conf.insert_json5(key, json.dumps(value))
     for key, value in z.extra.items():
@@ -301,6 +303,7 @@ def run_service(
     except (DeploymentError, ValueError, OSError) as exc:
         log.error("bad configuration: %s", exc)
         return EXIT_CONFIG
+    set_max_message_bytes(cfg.zenoh.max_message_bytes)
     stop = threading.Event()
 
     def _on_signal(signum: int, _frame: object) -> None:
