@@ -158,8 +158,7 @@ def segment_gaps(grid: Grid, a: FloatArray, b: FloatArray, eps: float) -> Segmen
     the vectorised reference); a compiled loop over each segment's cells."""
     from shared.contact_kernels import segment_gaps_kernel
 
-    a = _owned(np.asarray(a, dtype=np.float64).reshape(-1, 3), (-1, 3))
-    b = _owned(np.asarray(b, dtype=np.float64).reshape(-1, 3), (-1, 3))
+    a, b = _points(a), _points(b)
     n = a.shape[0]
     min_gap = np.empty(n)
     unknown = np.empty(n, bool)
@@ -190,12 +189,14 @@ def _grid_args(grid: Grid) -> tuple[FloatArray, float, float, float]:
 
 
 def _owned(x: FloatArray, shape: tuple[int, ...]) -> FloatArray:
-    """A fresh writable C-contiguous float64 copy of ``x`` broadcast to ``shape`` (-1 keeps
-    that axis): the kernels' per-element inputs, of one array type."""
-    x = np.asarray(x, dtype=np.float64)
-    if -1 in shape:
-        shape = tuple(x.shape[i] if s == -1 else s for i, s in enumerate(shape))
-    return np.array(np.broadcast_to(x, shape), dtype=np.float64, order="C", copy=True)
+    """A fresh writable C-contiguous float64 copy of ``x`` broadcast to ``shape``: the
+    kernels' per-element inputs, always of one array type."""
+    return np.array(np.broadcast_to(np.asarray(x, np.float64), shape), order="C", copy=True)
+
+
+def _points(x: FloatArray) -> FloatArray:
+    """Points (N, 3) as a fresh writable C-contiguous float64 array."""
+    return np.array(np.asarray(x, np.float64).reshape(-1, 3), order="C", copy=True)
 
 
 def segment_gaps_numpy(grid: Grid, a: FloatArray, b: FloatArray, eps: float) -> SegmentGaps:
@@ -294,7 +295,7 @@ def roll_first_contact(
     reference, for the definition); a compiled loop over each pivot's cells."""
     from shared.contact_kernels import roll_first_contact_kernel
 
-    p = _owned(np.asarray(p_ref, dtype=np.float64).reshape(-1, 3), (-1, 3))
+    p = _points(p_ref)
     n = p.shape[0]
     u = _owned(np.asarray(axis, np.float64).reshape(-1, 3), (n, 3))
     v = _owned(np.asarray(side, np.float64).reshape(-1, 3), (n, 3))
@@ -422,7 +423,7 @@ def tilted_first_contact(
     vectorised reference, for the definition); a compiled loop over each pivot's cells."""
     from shared.contact_kernels import tilted_first_contact_kernel
 
-    p = _owned(np.asarray(pivots, dtype=np.float64).reshape(-1, 3), (-1, 3))
+    p = _points(pivots)
     n = p.shape[0]
     out = np.empty(n)
     tilted_first_contact_kernel(

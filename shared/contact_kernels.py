@@ -36,10 +36,9 @@ def _lookup(d: np.ndarray, row: int, col: int) -> float:
 
 @njit(cache=True, inline="always")
 def _first_crossing(pos: float, comp: float, org: float, h: float) -> tuple[float, float, float]:
-    """The first cell-boundary crossing of a ray along one axis: (t, dt-defining terms).
-
-    Returns (cell + 0.5 sgn, sgn, inverse-safe comp); t_k = (org + (c0 + sgn k) h - pos) / comp.
-    """
+    """The terms of a ray's cell-boundary crossings along one axis: (c0, sgn, comp) with
+    c0 = cell + 0.5 sgn, so that the k-th crossing is t_k = (org + (c0 + sgn k) h - pos) / comp
+    (:func:`_crossing`); comp = 0 for a ray (nearly) parallel to the lines: no crossings."""
     if abs(comp) < 1e-12:
         return 0.0, 0.0, 0.0
     cell = np.rint((pos - org) / h)

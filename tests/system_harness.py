@@ -20,13 +20,19 @@ import pytest
 import zenoh
 
 from shared.client import client_session
-from shared.codec import decode
+from shared.codec import decode, encode
 from shared.demo import HOST_STALL_LOOKBACK, TIMEOUT_STOPS, free_port, local_env
 from shared.deployment import load_deployment
 from shared.host_stalls import HostStallWatch, stalls_overlapping
 from shared.keys import Keys
 from shared.launcher import Launcher, LaunchSpec, ServiceSpec
-from shared.messages import FollowerStatus
+from shared.messages import (
+    ErrorReply,
+    ExecuteReply,
+    ExecuteRequest,
+    FollowerStatus,
+    PlanRequest,
+)
 
 COMMANDS = {
     "router": "flipper-router",
@@ -222,3 +228,52 @@ class Collector:
 
     def close(self) -> None:
         self._sub.undeclare()
+
+
+# --- runs, as an operator starts and watches them --------------------------------------------
+
+
+def latest_status(col: Collector) -> FollowerStatus | None:
+    """The newest follower/status in ``col``, or None."""
+    items = col.snapshot()
+    return decode(items[-1][1], FollowerStatus) if items else None
+
+
+def start_run(
+    session: zenoh.Session, keys: Keys, status: Collector, ahead: float, since: float = 0.0
+) -> str:
+    """Execute a run ``ahead`` m straight on from the robot's position in a status received
+    after ``since`` (monotonic; after a restart of the world, its new position); returns its
+    id once the robot follows it (target 3 or later)."""
+
+    def pos() -> tuple[float, float, float] | None:
+        items = [d for t, d in status.snapshot() if t > since]
+        return decode(items[-1], FollowerStatus).position if items else None
+
+    p = wait_for(pos, 10, "a pose in the status")
+    req = ExecuteRequest(request=PlanRequest(start=(p[0], p[1]), goal=(p[0] + ahead, p[1])))
+    replies = list(session.get(keys.follower_execute, payload=encode(req), timeout=60.0))
+    assert replies and replies[0].ok is not None, (
+        decode(replies[0].err.payload.to_bytes(), ErrorReply) if replies else "no reply"
+    )
+    run_id = decode(replies[0].ok.payload.to_bytes(), ExecuteReply).run_id
+
+    def following() -> bool:
+        s = latest_status(status)
+        return bool(s and s.run_id == run_id and s.state == "following" and s.target_index >= 3)
+
+    wait_for(following, 60, "the robot following its plan")
+    return run_id
+
+
+def run_end(status: Collector, run_id: str, timeout: float) -> FollowerStatus:
+    """The first status of run ``run_id`` that is ``done`` or ``stopped``."""
+
+    def end() -> FollowerStatus | None:
+        for _, d in status.snapshot():
+            s = decode(d, FollowerStatus)
+            if s.run_id == run_id and s.state in ("done", "stopped"):
+                return s
+        return None
+
+    return wait_for(end, timeout, f"run {run_id} to end")

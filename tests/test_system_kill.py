@@ -29,9 +29,7 @@ import pytest
 from shared.codec import decode, encode
 from shared.messages import (
     ErrorReply,
-    ExecuteReply,
     ExecuteRequest,
-    FollowerStatus,
     PlanRequest,
     Pose,
     ServoState,
@@ -41,7 +39,9 @@ from tests.system_harness import (
     Stack,
     assert_run_done,
     rerun_if_host_froze,
+    run_end,
     stack,
+    start_run,
     wait_for,
 )
 
@@ -57,46 +57,6 @@ SECTIONS = {
     "sim": {"map": "flat"},
     "follower": {"plan_timeout": 3.0, "pose_timeout": 0.1},
 }
-
-
-def _status(col: Collector) -> FollowerStatus | None:
-    items = col.snapshot()
-    return decode(items[-1][1], FollowerStatus) if items else None
-
-
-def _execute(st: Stack, status: Collector, ahead: float, since: float = 0.0) -> str:
-    """Start a run ``ahead`` m straight on from the robot's position in a status received
-    after ``since`` (monotonic; after a restart of the world, its new position)."""
-
-    def pos() -> tuple[float, float, float] | None:
-        items = [d for t, d in status.snapshot() if t > since]
-        return decode(items[-1], FollowerStatus).position if items else None
-
-    pos = wait_for(pos, 10, "a pose in the status")
-    req = ExecuteRequest(request=PlanRequest(start=(pos[0], pos[1]), goal=(pos[0] + ahead, pos[1])))
-    replies = list(st.session.get(st.keys.follower_execute, payload=encode(req), timeout=60.0))
-    assert replies and replies[0].ok is not None, (
-        decode(replies[0].err.payload.to_bytes(), ErrorReply) if replies else "no reply"
-    )
-    run_id = decode(replies[0].ok.payload.to_bytes(), ExecuteReply).run_id
-
-    def moving() -> bool:
-        s = _status(status)
-        return bool(s and s.run_id == run_id and s.state == "following" and s.target_index >= 3)
-
-    wait_for(moving, 60, "the robot following its plan")
-    return run_id
-
-
-def _ended(status: Collector, run_id: str, timeout: float) -> FollowerStatus:
-    def end() -> FollowerStatus | None:
-        for _, d in status.snapshot():
-            s = decode(d, FollowerStatus)
-            if s.run_id == run_id and s.state in ("done", "stopped"):
-                return s
-        return None
-
-    return wait_for(end, timeout, f"run {run_id} to end")
 
 
 def _stop_time(poses: Collector, t_event: float, window: float = 0.05) -> float:
@@ -117,8 +77,8 @@ def _stop_time(poses: Collector, t_event: float, window: float = 0.05) -> float:
 
 
 def _new_run_succeeds(st: Stack, status: Collector, since: float = 0.0) -> None:
-    run_id = _execute(st, status, ahead=0.2, since=since)
-    _ended(status, run_id, 60)
+    run_id = start_run(st.session, st.keys, status, ahead=0.2, since=since)
+    run_end(status, run_id, 60)
     assert_run_done(st, status.snapshot(), run_id)
 
 
@@ -128,11 +88,11 @@ def test_servo_driver_killed_the_motors_stop_themselves() -> None:
         status = Collector(st.session, st.keys.follower_status)
         poses = Collector(st.session, st.keys.tracker_pose)
         try:
-            run_id = _execute(st, status, ahead=0.5)
+            run_id = start_run(st.session, st.keys, status, ahead=0.5)
             st.child("servo_driver").send_signal(signal.SIGKILL)
             t_kill = time.monotonic()
             dt = _stop_time(poses, t_kill)
-            s = _ended(status, run_id, 5)
+            s = run_end(status, run_id, 5)
             print(f"servo driver killed: the robot stopped {1e3 * dt:.0f} ms later ({s.reason})")
             assert s.state == "stopped" and s.reason and s.reason.startswith("servo_stale"), s
             assert dt <= MARGIN * STOP_DEADLINE, dt
@@ -149,11 +109,11 @@ def test_mapper_and_planner_killed_the_run_goes_on_and_new_plans_wait_for_them()
     with stack(sections=SECTIONS) as st:
         status = Collector(st.session, st.keys.follower_status)
         try:
-            run_id = _execute(st, status, ahead=0.4)
+            run_id = start_run(st.session, st.keys, status, ahead=0.4)
             for name in ("planner", "mapper"):
                 st.child(name).send_signal(signal.SIGKILL)
             # the run in progress goes on to its end on the plan it holds
-            s = _ended(status, run_id, 60)
+            s = run_end(status, run_id, 60)
             assert_run_done(st, status.snapshot(), run_id)
             # meanwhile a plan query has nobody to answer it, and an execute that needs a plan
             # (or the live map) is refused with a reason
@@ -185,10 +145,10 @@ def test_sim_killed_the_services_report_their_stale_inputs() -> None:
         status = Collector(st.session, st.keys.follower_status)
         state = Collector(st.session, st.keys.servo_state)
         try:
-            run_id = _execute(st, status, ahead=0.5)
+            run_id = start_run(st.session, st.keys, status, ahead=0.5)
             st.child("sim").send_signal(signal.SIGKILL)
             t_kill = time.monotonic()
-            s = _ended(status, run_id, 5)
+            s = run_end(status, run_id, 5)
             assert s.state == "stopped" and s.reason, s
             assert s.reason.startswith(("pose_stale", "servo_stale")), s
 
@@ -218,7 +178,7 @@ def test_router_killed_the_robot_stops_and_the_services_reconnect() -> None:
         status = Collector(st.session, st.keys.follower_status)
         poses = Collector(st.session, st.keys.tracker_pose)
         try:
-            run_id = _execute(st, status, ahead=0.5)
+            run_id = start_run(st.session, st.keys, status, ahead=0.5)
             last = decode(poses.snapshot()[-1][1], Pose).position
             st.child("router").send_signal(signal.SIGKILL)
             t_kill = time.monotonic()
@@ -232,7 +192,7 @@ def test_router_killed_the_robot_stops_and_the_services_reconnect() -> None:
             wait_for(lambda: poses.snapshot()[-1][0] > t_back, 10, "poses after the restart")
             now = decode(poses.snapshot()[-1][1], Pose).position
             moved = abs(now[0] - last[0]) + abs(now[1] - last[1])
-            s = _ended(status, run_id, 10)
+            s = run_end(status, run_id, 10)
             print(
                 f"router killed for {t_back - t_kill:.1f} s: the robot moved {1e3 * moved:.1f} mm "
                 f"after it ({s.reason}); every service seen again {t_all:.1f} s after the kill"

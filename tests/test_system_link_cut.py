@@ -36,8 +36,15 @@ from shared.deployment import load_deployment
 from shared.launcher import Launcher, LaunchSpec, ServiceSpec, resolve_command
 from shared.messages import FollowerStatus, Pose, ServoCommand
 from shared.recording import read_recording
-from tests.system_harness import COMMANDS, Collector, Output, wait_for
-from tests.test_system_kill import _ended, _execute, _status
+from tests.system_harness import (
+    COMMANDS,
+    Collector,
+    Output,
+    latest_status,
+    run_end,
+    start_run,
+    wait_for,
+)
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime, pytest.mark.xdist_group("realtime")]
 
@@ -147,14 +154,14 @@ def test_the_radio_link_cut_mid_run_stops_the_robot_and_nothing_moves_after(
             k = robot.keys
             status = Collector(session, k.follower_status)
             try:
-                wait_for(lambda: _status(status), 20, "the robot's status across the link")
-                run_id = _execute_with(session, k, status, ahead=0.6)
+                wait_for(lambda: latest_status(status), 20, "the robot's status across the link")
+                run_id = start_run(session, k, status, ahead=0.6)
                 _ip("link", "set", host_if, "down")  # the radio link is cut
                 t_cut = time.monotonic()
                 time.sleep(4.0)
                 _ip("link", "set", host_if, "up")
                 t_back = time.monotonic()
-                s = _ended(status, run_id, 30)
+                s = run_end(status, run_id, 30)
                 t_seen = time.monotonic() - t_back
                 assert s.state == "stopped" and s.reason and s.reason.startswith("link_lost"), s
                 print(
@@ -162,11 +169,11 @@ def test_the_radio_link_cut_mid_run_stops_the_robot_and_nothing_moves_after(
                     f"{t_seen:.1f} s after the link returned"
                 )
                 time.sleep(1.0)  # nothing moves until the operator executes again
-                latest = _status(status)
+                latest = latest_status(status)
                 assert latest is not None and latest.run_id == run_id
                 assert latest.state == "stopped", latest
-                run2 = _execute_with(session, k, status, ahead=0.2)
-                end = _ended(status, run2, 60)
+                run2 = start_run(session, k, status, ahead=0.2)
+                end = run_end(status, run2, 60)
                 assert end.state == "done", end
             finally:
                 status.close()
@@ -202,13 +209,3 @@ def test_the_radio_link_cut_mid_run_stops_the_robot_and_nothing_moves_after(
     assert stop_t - t_cut <= 3.0 * LEASE_MS / 1000  # seen gone within the lease (margin)
     assert moving == [], moving[:3]
     assert abs(x_end - x_stop) < 0.01
-
-
-def _execute_with(session: object, keys: object, status: Collector, ahead: float) -> str:
-    class _St:  # the bits of tests.system_harness.Stack that _execute uses
-        pass
-
-    st = _St()
-    st.session = session  # type: ignore[attr-defined]
-    st.keys = keys  # type: ignore[attr-defined]
-    return _execute(st, status, ahead)  # type: ignore[arg-type]

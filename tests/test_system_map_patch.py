@@ -20,11 +20,13 @@ from tests.system_harness import (
     Collector,
     Stack,
     assert_run_done,
+    latest_status,
     rerun_if_host_froze,
+    run_end,
     stack,
+    start_run,
     wait_for,
 )
-from tests.test_system_kill import _ended, _execute, _status
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime, pytest.mark.xdist_group("realtime")]
 
@@ -54,11 +56,11 @@ def _box_patch(st: Stack, x0: float, y0: float, height: float) -> MapPatch:
 def _run_into_a_box(st: Stack, height: float) -> tuple[str, FollowerStatus, float]:
     status = Collector(st.session, st.keys.follower_status)
     try:
-        s0 = wait_for(lambda: (s := _status(status)) and s.position and s, 10, "a status")
+        s0 = wait_for(lambda: (s := latest_status(status)) and s.position and s, 10, "a status")
         x0, y0 = s0.position[0], s0.position[1]
-        run_id = _execute(st, status, ahead=0.8)
+        run_id = start_run(st.session, st.keys, status, ahead=0.8)
         st.session.put(st.keys.map_patch, encode(_box_patch(st, x0, y0, height)))
-        s = _ended(status, run_id, 30)
+        s = run_end(status, run_id, 30)
         assert s.state == "stopped" and s.reason and s.reason.startswith("path_blocked"), s
         stopped_at = s.position[0] if s.position else math.nan
         # it stopped before the box: the base's front (S1) has not reached it
@@ -84,7 +86,7 @@ def test_a_box_too_high_stops_the_robot_before_it_and_it_stays_stopped() -> None
         )
         status = Collector(st.session, st.keys.follower_status)
         try:
-            latest = wait_for(lambda: _status(status), 5, "a status")
+            latest = wait_for(lambda: latest_status(status), 5, "a status")
             assert latest.run_id == run_id and latest.state == "stopped", latest
             assert latest.track_left == 0.0 and latest.track_right == 0.0
         finally:
@@ -106,7 +108,7 @@ def test_a_low_plank_is_replanned_over_and_the_new_run_reaches_the_goal() -> Non
                 return None
 
             run2 = wait_for(new_run, 90, "the replanned run")
-            end = _ended(status, run2, 120)
+            end = run_end(status, run2, 120)
             assert_run_done(st, status.snapshot(), run2)
             assert end.position is not None
             print(f"replanned as run {run2}: done at x = {end.position[0] - x0:.3f} m of 0.8")

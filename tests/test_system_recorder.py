@@ -13,35 +13,22 @@ from pathlib import Path
 import pytest
 
 from shared.codec import decode, encode
-from shared.messages import ExecuteReply, ExecuteRequest, FollowerStatus, PlanRequest, StopRequest
+from shared.messages import FollowerStatus, StopRequest
 from shared.recording import read_recording
 from shared.report_cli import report_from_recording
 from tests.system_harness import (
     ALL_WITH_RECORDER,
     Collector,
-    Stack,
     assert_run_done,
     rerun_if_host_froze,
     stack,
+    start_run,
     wait_for,
 )
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime, pytest.mark.xdist_group("realtime")]
 
 FLUSH = 0.5  # s, [recorder] flush_period
-
-
-def _execute(st: Stack, status: Collector, ahead: float) -> str:
-    def pose() -> tuple[float, float] | None:
-        items = status.snapshot()
-        s = decode(items[-1][1], FollowerStatus) if items else None
-        return (s.position[0], s.position[1]) if s and s.position else None
-
-    x, y = wait_for(pose, 10, "a pose in the follower's status")
-    req = ExecuteRequest(request=PlanRequest(start=(x, y), goal=(x + ahead, y)))
-    replies = list(st.session.get(st.keys.follower_execute, payload=encode(req), timeout=60.0))
-    assert replies and replies[0].ok is not None, replies[0].err.payload.to_bytes()
-    return decode(replies[0].ok.payload.to_bytes(), ExecuteReply).run_id
 
 
 @rerun_if_host_froze
@@ -58,7 +45,7 @@ def test_a_run_is_recorded_and_its_report_rebuilt_and_a_killed_recorder_loses_li
         status = Collector(st.session, st.keys.follower_status)
         try:
             # 1. a whole run: recorded, closed after its end, and its report rebuilt
-            run_id = _execute(st, status, ahead=0.3)
+            run_id = start_run(st.session, st.keys, status, ahead=0.3)
 
             def ended() -> bool:
                 return any(
@@ -73,7 +60,7 @@ def test_a_run_is_recorded_and_its_report_rebuilt_and_a_killed_recorder_loses_li
             wait_for(lambda: "recorder" in read_recording(path).metadata, 10, "the file closed")
             rec = read_recording(path)
             assert not rec.truncated
-            assert rec.metadata["recorder"]["dropped"] == "0"
+            assert rec.metadata["recorder"]["dropped_since_start"] == "0"
             n_pose = len(rec.samples["tracker/pose"])
             summary = report_from_recording(path, tmp_path / "report")
             assert summary["success"], summary
@@ -82,7 +69,7 @@ def test_a_run_is_recorded_and_its_report_rebuilt_and_a_killed_recorder_loses_li
             assert n_pose >= 0.9 * 100 * (0.3 / 0.05), n_pose  # 100 Hz over >= 6 s of driving
 
             # 2. the recorder killed mid-run: the file holds the run up to its last flush
-            run2 = _execute(st, status, ahead=0.5)
+            run2 = start_run(st.session, st.keys, status, ahead=0.5)
             time.sleep(2.0)
             st.child("recorder").send_signal(signal.SIGKILL)
             t_kill = time.monotonic()

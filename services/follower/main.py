@@ -288,7 +288,7 @@ class Follower:
         # the plan goes out before the run's first status, so a recorder files it first
         self.ctx.session.put(
             self.ctx.keys.follower_plan,
-            encode(RunPlan(run_id=run.run_id, plan=dict(doc))),
+            encode(RunPlan(run_id=run.run_id, plan=run.doc)),
             congestion_control=zenoh.CongestionControl.BLOCK,
         )
         with self.lock:
@@ -509,6 +509,13 @@ def _body(ctx: ServiceContext) -> None:
         last_status = time.monotonic()
         last_phase = run.state.phase if run is not None else "idle"
 
+    def halt(run: Run, reason: str) -> None:
+        """Stop a run now: tracks to zero, flippers held, and the status says why."""
+        run.state = stop(run.state, reason)
+        send(hold_command(run.state))  # the stop command first, before anything slower
+        publish_status(run)
+        ctx.log.warning("run %s stopped: %s", run.run_id, run.state.stop_reason)
+
     try:
         # the path watch's clearance kernels, compiled or loaded now rather than mid-run
         ctx.log.info("path-check kernels ready in %.2f s", warm_up())
@@ -540,36 +547,21 @@ def _body(ctx: ServiceContext) -> None:
                     log_limited(ctx.log, "stop", logging.WARNING, "follower/stop: %s", exc)
                     why = "operator (unreadable stop request)"
                 if run is not None and run.state.phase in ACTIVE_PHASES:
-                    run.state = stop(run.state, f"cancelled: stop requested ({why})")
-                    ctx.log.warning("run %s %s", run.run_id, run.state.stop_reason)
-                    send(hold_command(run.state))
-                    publish_status(run)
-            # the link to a service the run depends on is gone (its liveliness token)
-            gone = f.links.missing() if run is not None else []
-            if gone and run is not None and run.state.phase in ACTIVE_PHASES:
-                run.state = stop(
-                    run.state, f"link_lost: {', '.join(gone)} gone (liveliness; stop_on_link_loss)"
-                )
-                ctx.log.warning("run %s stopped: %s", run.run_id, run.state.stop_reason)
-                send(hold_command(run.state))
-                publish_status(run)
-            # a changed map rules out the path ahead (the map watch found it)
-            block = f.block
-            if (
-                block is not None
-                and run is not None
-                and block.run_id == run.run_id
-                and run.state.phase in ACTIVE_PHASES
-            ):
-                b = block.blocked
-                run.state = stop(
-                    run.state,
-                    f"path_blocked: configuration {b.index} (s = {run.plan.s[b.index]:.3f} m) "
-                    f"fails {b.check} on the changed map (seq {block.seq})",
-                )
-                ctx.log.warning("run %s stopped: %s", run.run_id, run.state.stop_reason)
-                send(hold_command(run.state))
-                publish_status(run)
+                    halt(run, f"cancelled: stop requested ({why})")
+            if run is not None and run.state.phase in ACTIVE_PHASES:
+                # the link to a service the run depends on is gone (its liveliness token)
+                gone = f.links.missing()
+                if gone:
+                    halt(run, f"link_lost: {', '.join(gone)} gone (liveliness; stop_on_link_loss)")
+                # a changed map rules out the path ahead (the map watch found it)
+                block = f.block
+                if block is not None and block.run_id == run.run_id:
+                    b = block.blocked
+                    halt(
+                        run,
+                        f"path_blocked: configuration {b.index} (s = {run.plan.s[b.index]:.3f} m)"
+                        f" fails {b.check} on the changed map (seq {block.seq})",
+                    )
             if item is not None:
                 seen = item.count
                 try:
@@ -615,10 +607,7 @@ def _body(ctx: ServiceContext) -> None:
                     run.state, now, last_pose_t, servo.t if servo is not None else None, cfg
                 )
                 if timeout_reason is not None:
-                    run.state = stop(run.state, timeout_reason)
-                    send(hold_command(run.state))
-                    ctx.log.warning("run %s stopped: %s", run.run_id, timeout_reason)
-                    publish_status(run)
+                    halt(run, timeout_reason)
             period = (
                 1.0 / cfg.status_rate
                 if run is not None and run.state.phase in ACTIVE_PHASES

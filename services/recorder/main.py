@@ -19,6 +19,7 @@ import argparse
 import logging
 import queue
 import re
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,17 +49,21 @@ class Intake:
 
     def __init__(self, size: int) -> None:
         self.queue: queue.Queue[_Sample] = queue.Queue(maxsize=size)
-        self.received = 0
-        self.dropped = 0
+        self.received = 0  # since the recorder started (zenoh may call back from several
+        self.dropped = 0  # threads: the counts change under _lock)
+        self._lock = threading.Lock()
 
     def callback(self, topic: str) -> Any:
         def cb(sample: Any) -> None:
             item = _Sample(topic, time.time_ns(), time.monotonic_ns(), sample.payload.to_bytes())
-            self.received += 1
             try:
                 self.queue.put_nowait(item)
+                lost = 0
             except queue.Full:
-                self.dropped += 1
+                lost = 1
+            with self._lock:
+                self.received += 1
+                self.dropped += lost
 
         return cb
 
@@ -78,8 +83,7 @@ class RunSplitter:
         self.files: list[Path] = []
 
     def take(self, s: _Sample, intake: Intake) -> None:
-        if self.writer is not None and self.ends_at is not None and s.mono_ns > self.ends_at:
-            self.close(intake)
+        self.tick(s.mono_ns, intake)
         if s.topic == "follower/plan":
             self._open(s, intake)
         if self.writer is None:
@@ -124,10 +128,10 @@ class RunSplitter:
     def close(self, intake: Intake) -> None:
         if self.writer is None:
             return
-        stats = {
+        stats = {  # this file's samples; the recorder's counts since it started
             "written": self.writer.written,
-            "received": intake.received,
-            "dropped": intake.dropped,
+            "received_since_start": intake.received,
+            "dropped_since_start": intake.dropped,
         }
         self.writer.close(stats)
         log.info(
@@ -148,7 +152,8 @@ def _body(ctx: ServiceContext) -> None:
     ]
     ctx.log.info("recording runs into %s (%d keys)", directory.resolve(), len(topics))
     ctx.ready()
-    last_flush = time.monotonic()
+    flush_ns = int(rc.flush_period * 1e9)
+    last_flush = time.monotonic_ns()
     dropped_seen = 0
     try:
         while not ctx.stop.is_set():
@@ -158,9 +163,9 @@ def _body(ctx: ServiceContext) -> None:
                 s = None
             if s is not None:
                 splitter.take(s, intake)
-            now = time.monotonic()
-            splitter.tick(time.monotonic_ns(), intake)
-            if now - last_flush >= rc.flush_period:
+            now = time.monotonic_ns()
+            splitter.tick(now, intake)
+            if now - last_flush >= flush_ns:
                 if splitter.writer is not None:
                     splitter.writer.flush()
                 last_flush = now
