@@ -1,7 +1,7 @@
 """Thin Zenoh clients of the contract: what the operator commands and the tests use.
 
 - :func:`client_session`: a client-mode session to the deployment's router, authenticated
-  (``[security] mode = "usrpwd"``) as ``operator`` (or ``[security] identity``).
+  (``[security] mode``, mtls or usrpwd) as ``operator`` (or ``[security] identity``).
 - :func:`plan`: one ``plan`` query -> the plan reply or the error reply (never silence: no
   reply at all becomes a :class:`ClientError`).
 - :func:`execute`, :func:`stop`.

@@ -51,9 +51,10 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def local_env(port: int, **sections: dict[str, Any]) -> dict[str, str]:
-    """Environment for services on ``port`` (router and clients), plus section overrides."""
-    endpoint = f"tcp/127.0.0.1:{port}"
+def local_env(port: int, *, tls: bool = False, **sections: dict[str, Any]) -> dict[str, str]:
+    """Environment for services on ``port`` (router and clients; ``tls/`` endpoints with
+    ``tls``, as ``[security] mode = "mtls"`` needs), plus section overrides."""
+    endpoint = f"{'tls' if tls else 'tcp'}/127.0.0.1:{port}"
     env = {
         "FLIPPER_ZENOH__CONNECT": json.dumps([endpoint]),
         "FLIPPER_ZENOH__ROUTER_LISTEN": json.dumps([endpoint]),

@@ -276,15 +276,17 @@ class SimConfig(_Section):
 class SecuritySettings(_Section):
     """Authentication and access control of the Zenoh network (``shared.security``)."""
 
-    mode: Literal["none", "usrpwd"] = Field(
+    mode: Literal["none", "usrpwd", "mtls"] = Field(
         "none",
-        description="none: open network; usrpwd: user/password per identity and the "
-        "router's access-control policy (default deny)",
+        description="none: open network; mtls: mutual TLS, a certificate per identity from "
+        "the deployment's CA (tls/ endpoints); usrpwd: user/password per identity; both with "
+        "the routers' access-control policy (default deny)",
     )
     credentials: str | None = Field(
         None,
-        description="directory of flipper security init (<identity>.password, users.txt); "
-        "relative paths are from the working directory",
+        description="directory of flipper security init (mtls: ca.pem, <identity>.pem and "
+        ".key; usrpwd: <identity>.password, users.txt); relative paths are from the "
+        "working directory",
     )
     identity: str | None = Field(
         None, description="identity of the operator tools' sessions (default operator)"
@@ -304,10 +306,11 @@ class SecuritySettings(_Section):
 
     @model_validator(mode="after")
     def _credentials_dir(self) -> SecuritySettings:
-        if self.mode == "usrpwd":
+        if self.mode != "none":
             if self.credentials is None:
                 raise ValueError(
-                    'mode "usrpwd" needs credentials = DIR (made by flipper security init DIR)'
+                    f'mode "{self.mode}" needs credentials = DIR (made by flipper security '
+                    f"init DIR --mode {self.mode})"
                 )
             if not Path(self.credentials).is_dir():
                 raise ValueError(
@@ -352,13 +355,22 @@ class DeploymentConfig(_Section):
                 f'security mode "{self.security.mode}" needs zenoh.mode = "client": a peer\'s '
                 "own links bypass the router's access control"
             )
-        if self.zenoh.router_connect:
+        if self.security.mode == "usrpwd" and self.zenoh.router_connect:
             raise ValueError(
                 'security mode "usrpwd" cannot link routers (zenoh.router_connect): a '
                 "router link is authenticated one way only, and the connecting router's "
                 "access control denies everything on it; connect every service to one "
-                "router (or use mutual TLS, a later step)"
+                'router, or use mode "mtls"'
             )
+        if self.security.mode == "mtls":
+            z = self.zenoh
+            for name in ("connect", "listen", "router_listen", "router_connect"):
+                plain = [e for e in getattr(z, name) if not e.startswith("tls/")]
+                if plain:
+                    raise ValueError(
+                        f'security mode "mtls" needs tls/ endpoints: zenoh.{name} has '
+                        f"{', '.join(plain)} (e.g. tls/127.0.0.1:7447)"
+                    )
         return self
 
 

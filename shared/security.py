@@ -1,38 +1,43 @@
 """Authentication and access control of the Zenoh network (the ``[security]`` section).
 
-What is implemented now: **user/password** (zenoh ``usrpwd``). ``flipper security init DIR``
-makes one random password per identity (:data:`IDENTITIES`: the router, each service, and
-``operator`` for the operator's commands and tools), ``DIR/<identity>.password`` (mode 0600),
-and the router's dictionary ``DIR/users.txt`` (``user:password`` lines, 0600). With
-``[security] mode = "usrpwd"`` and ``credentials = DIR``:
+Two modes, both with the routers' access-control policy (:func:`access_control`):
 
-- each service authenticates as its own name (``transport/auth/usrpwd/user``/``password``),
-  the operator sessions (``shared.client.client_session``: the ``flipper`` commands, the
-  launcher, the demo) as ``operator`` (``[security] identity`` overrides it);
-- the router checks every session against ``users.txt``: no credentials, an unknown user or
-  a wrong password are refused at open (client mode fails fast, ``zenoh.ZError``);
-- the router enforces :func:`access_control`: ``default_permission: "deny"``, one subject
-  per identity (by username), and rules that allow exactly what each service does on the
-  keys of the contract (:func:`policy_table`; ``python -m shared.security`` prints it as a
-  table). A denied message raises nothing at its sender: it is
-  dropped at the router, so the receiver never sees it.
+- **mutual TLS** (``mode = "mtls"``, the default of ``flipper security init DIR``): a small
+  CA made for the deployment and one certificate per identity (:data:`IDENTITIES`: the
+  router, each service, and ``operator`` for the operator's commands and tools; see
+  ``shared.certificates``). Every endpoint is ``tls/``; each session presents its identity's
+  certificate and checks the router's (``verify_name_on_connect``: the router's certificate
+  must name the address connected to), the router checks the session's against the CA
+  (``enable_mtls``), and the policy's subjects are the certificates' common names;
+- **user/password** (``mode = "usrpwd"``, ``flipper security init DIR --mode usrpwd``): one
+  random password per identity (``DIR/<identity>.password``, 0600) and the router's
+  dictionary ``DIR/users.txt``; the policy's subjects are the usernames.
 
-Defaults: a deployment's ``[security] mode`` stays ``"none"`` (an open network, as before)
-until it is set; the authentication to set is user/password, the default and for now the
-only one, because it needs nothing but the Python package and one file per host (two on the
-router's), no certificate lifetimes to manage, works over any link, and gives every session
-the name the access-control policy needs. Its limits, which **mutual TLS** (the later step: a
-small CA made by a ``flipper`` sub-command, one certificate per identity, ``tls/`` endpoints
-with ``enable_mtls``, ACL subjects by ``cert_common_names``) removes:
+In both, each service authenticates as its own name, the operator sessions
+(``shared.client.client_session``: the ``flipper`` commands, the launcher, the demo) as
+``operator`` (``[security] identity`` overrides it); the router refuses at open a session
+without valid credentials (client mode fails fast, ``zenoh.ZError``) and enforces
+``default_permission: "deny"`` with rules that allow exactly what each service does on the
+keys of the contract (:func:`policy_table`; ``python -m shared.security`` prints it as a
+table). A denied message raises nothing at its sender: it is dropped at the router, so the
+receiver never sees it.
 
-- the link is not encrypted: anyone on the network path can read, and tamper with, every
-  message of an authenticated session;
-- authentication is one-way: the router checks the client, the client does not check the
-  router. Measured here: two routers linked with usrpwd see each other's identity only on
-  the listening side; the connecting router's access control finds no subject for the link
-  and denies everything on it. So ``router_connect`` (two routers) is refused under usrpwd:
-  connect the base station's services as clients to the robot's router instead, or wait
-  for mTLS, where both ends present a certificate.
+Why mutual TLS is the default of ``init`` (a deployment's ``[security] mode`` itself stays
+``"none"``, an open network for the all-in-one simulation on loopback, until it is set):
+
+- the links are encrypted: under usrpwd anyone on the network path (the radio) can read, and
+  tamper with, every message of an authenticated session;
+- both ends are authenticated: under usrpwd the router checks the client but the client
+  does not check the router. Measured here: two routers linked with usrpwd see each other's
+  identity only on the listening side; the connecting router's access control finds no
+  subject for the link and denies everything on it. So ``router_connect`` (the two-host
+  deployment, two routers) is refused under usrpwd, and works under mtls, where both ends
+  present a certificate (``router`` relays the contract's messages between the routers,
+  since each router has judged its own sessions: whoever holds the router's key can be a
+  router, so that key is guarded like the CA's).
+
+usrpwd stays for what it is simpler at: no certificate lifetimes to manage (mtls
+certificates expire, default 825 days; ``init --force`` issues new ones), one file per host.
 
 The policy (``prefix`` ``P``, every key below is ``P/<key>``; see :func:`policy_table`):
 
@@ -78,6 +83,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from shared.certificates import (
+    DEFAULT_DAYS,
+    DEFAULT_ROUTER_HOSTS,
+    CertificateError,
+    check_identity,
+    init_certificates,
+)
 from shared.deployment import (
     IDENTITIES,
     OPERATOR,
@@ -104,7 +116,7 @@ __all__ = [
     "policy_table",
     "read_password",
     "security_env",
-    "usrpwd_settings",
+    "security_settings",
     "users_file",
 ]
 
@@ -135,6 +147,7 @@ DATA_KEYS = (
 )
 SIM_KEYS = ("sim/mocap", "sim/joints/command", "sim/joints/state")
 READ_QUERY_KEYS = ("plan", "map/elevation", "map/inflated")
+EXECUTE_KEYS = ("follower/execute",)
 
 
 @dataclass(frozen=True)
@@ -236,11 +249,15 @@ def _identities(simulated: bool) -> tuple[str, ...]:
     return tuple(i for i in IDENTITIES if simulated or i not in SIM_ONLY_IDENTITIES)
 
 
-def policy_table(prefix: str, simulated: bool) -> dict[str, list[Grant]]:
+def policy_table(
+    prefix: str, simulated: bool, *, router_links: bool = False
+) -> dict[str, list[Grant]]:
     """Every identity's grants (full key expressions). ``"*"``: the grants of everyone.
 
     Identities without a policy (the ``sim`` outside simulation) are not in the table, and
-    so denied everything by the default.
+    so denied everything by the default. ``router_links`` (mutual TLS, where a router link
+    is authenticated both ways): the ``router`` identity also relays every message of the
+    contract in both directions, since each router has already judged its own sessions.
     """
     k = Keys(prefix)
 
@@ -280,16 +297,26 @@ def policy_table(prefix: str, simulated: bool) -> dict[str, list[Grant]]:
         g.add(f"{ident}:ask-matching", ["declare_queryable"], "egress", asks)
         if use.token:
             g.add(f"{ident}:token", ["liveliness_token"], "ingress", [k.alive(ident)])
+        if ident == "router" and router_links:
+            relay = [m for m in MESSAGES if m != "delete"]
+            every = data + full(READ_QUERY_KEYS + EXECUTE_KEYS) + alive
+            for flow in ("ingress", "egress"):
+                g.add(f"router:relay-{flow}", relay, flow, every)
         table[ident] = g.grants
     return table
 
 
-def access_control(prefix: str, simulated: bool) -> dict[str, Any]:
-    """The router's ``access_control`` configuration (zenoh 1.x JSON), default deny."""
-    table = policy_table(prefix, simulated)
+def access_control(prefix: str, simulated: bool, mode: str = "usrpwd") -> dict[str, Any]:
+    """The router's ``access_control`` configuration (zenoh 1.x JSON), default deny; each
+    identity is a subject by its username (``usrpwd``) or certificate common name
+    (``mtls``)."""
+    if mode not in ("usrpwd", "mtls"):
+        raise ValueError(f"no access control for security mode {mode!r}")
+    table = policy_table(prefix, simulated, router_links=mode == "mtls")
     everyone = [i for i in table if i != "*"]
     rules = [g.rule() for grants in table.values() for g in grants]
-    subjects = [{"id": i, "usernames": [i]} for i in everyone]
+    by = "usernames" if mode == "usrpwd" else "cert_common_names"
+    subjects = [{"id": i, by: [i]} for i in everyone]
     policies = [{"rules": [g.id for g in table["*"]], "subjects": everyone}]
     # zenoh refuses a policy with an empty rule list
     policies += [{"rules": [g.id for g in table[i]], "subjects": [i]} for i in everyone if table[i]]
@@ -343,10 +370,11 @@ def read_password(credentials: str | Path, identity: str) -> str:
     return pw
 
 
-def usrpwd_settings(cfg: DeploymentConfig, identity: str, *, router: bool) -> dict[str, Any]:
+def security_settings(cfg: DeploymentConfig, identity: str, *, router: bool) -> dict[str, Any]:
     """The zenoh configuration entries (``/`` paths -> values) of ``[security]`` for a session
-    of ``identity`` (the router: its dictionary and the access-control policy). Empty for
-    ``mode = "none"``. :class:`DeploymentError` for a missing credentials file."""
+    of ``identity`` (a router also gets the access-control policy and, under usrpwd, its
+    dictionary). Empty for ``mode = "none"``. :class:`DeploymentError` for a credentials
+    file that is missing or cannot be used (mtls: see :func:`check_identity`)."""
     sec = cfg.security
     if sec.mode == "none":
         return {}
@@ -355,9 +383,25 @@ def usrpwd_settings(cfg: DeploymentConfig, identity: str, *, router: bool) -> di
     assert sec.credentials is not None  # validated with the deployment
     out: dict[str, Any] = {}
     if router:
+        out["access_control"] = access_control(cfg.zenoh.prefix, is_simulated(cfg), sec.mode)
+    if sec.mode == "mtls":
+        try:
+            files = check_identity(sec.credentials, identity)
+        except CertificateError as exc:
+            raise DeploymentError(f"security: {exc}") from None
+        tls = "transport/link/tls"
+        out[f"{tls}/root_ca_certificate"] = str(files.ca)
+        out[f"{tls}/enable_mtls"] = True
+        out[f"{tls}/verify_name_on_connect"] = True
+        out[f"{tls}/connect_certificate"] = str(files.certificate)
+        out[f"{tls}/connect_private_key"] = str(files.key)
+        if router:
+            out[f"{tls}/listen_certificate"] = str(files.certificate)
+            out[f"{tls}/listen_private_key"] = str(files.key)
+        return out
+    if router:
         users = _private_file(users_file(sec.credentials), "the router's user dictionary")
         out["transport/auth/usrpwd/dictionary_file"] = str(users.resolve())
-        out["access_control"] = access_control(cfg.zenoh.prefix, is_simulated(cfg))
     out["transport/auth/usrpwd/user"] = identity
     out["transport/auth/usrpwd/password"] = read_password(sec.credentials, identity)
     return out
@@ -398,17 +442,17 @@ def init_credentials(
     return files
 
 
-def deployment_lines(directory: str | Path) -> str:
+def deployment_lines(directory: str | Path, mode: str = "usrpwd") -> str:
     """The ``[security]`` section to add to a deployment file for ``directory``."""
     return (
-        f'[security]\nmode = "usrpwd"\ncredentials = {json.dumps(str(Path(directory).resolve()))}\n'
+        f'[security]\nmode = "{mode}"\ncredentials = {json.dumps(str(Path(directory).resolve()))}\n'
     )
 
 
-def security_env(directory: str | Path) -> dict[str, str]:
-    """The environment (``FLIPPER_SECURITY__*``) that turns usrpwd on with ``directory``."""
+def security_env(directory: str | Path, mode: str = "usrpwd") -> dict[str, str]:
+    """The environment (``FLIPPER_SECURITY__*``) that turns ``mode`` on with ``directory``."""
     return {
-        "FLIPPER_SECURITY__MODE": "usrpwd",
+        "FLIPPER_SECURITY__MODE": mode,
         "FLIPPER_SECURITY__CREDENTIALS": str(Path(directory).resolve()),
     }
 
@@ -428,18 +472,27 @@ def _cmd_init(args: argparse.Namespace) -> int:
         sys.stderr.write(f"{prog}: error: {exc}\n")
         return 2
     try:
-        files = init_credentials(args.dir, force=args.force)
-    except (FileExistsError, OSError) as exc:
+        if args.mode == "mtls":
+            files = init_certificates(
+                args.dir,
+                IDENTITIES,
+                router_hosts=args.router_host or DEFAULT_ROUTER_HOSTS,
+                days=args.days,
+                force=args.force,
+            )
+        else:
+            files = init_credentials(args.dir, force=args.force)
+    except (FileExistsError, OSError, ValueError) as exc:
         sys.stderr.write(f"{prog}: error: {exc}\n")
         return 2
     d = Path(args.dir).resolve()
     out = sys.stdout
-    out.write(f"{prog}: wrote {len(files)} files in {d} (mode 0600):\n")
+    out.write(f"{prog}: wrote {len(files)} files in {d} (keys and passwords mode 0600):\n")
     for f in files:
         out.write(f"  {f.name}\n")
     target = f"the deployment file {args.config}" if args.config else "the deployment file"
     out.write(f"\nAdd to {target} (or set FLIPPER_SECURITY__MODE / __CREDENTIALS):\n\n")
-    out.write(deployment_lines(d))
+    out.write(deployment_lines(d, args.mode))
     if cfg is not None:
         sim = is_simulated(cfg)
         out.write(
@@ -447,27 +500,55 @@ def _cmd_init(args: argparse.Namespace) -> int:
             f"{'simulated (sim/** keys allowed)' if sim else 'not simulated (no sim/** keys)'}"
             ".\n"
         )
-        if cfg.zenoh.router_connect:
+        if cfg.zenoh.router_connect and args.mode == "usrpwd":
             out.write(
                 "warning: this deployment links routers (router_connect): usrpwd cannot "
-                "authenticate a router link both ways; connect every service to one router\n"
+                "authenticate a router link both ways; use --mode mtls, or connect every "
+                "service to one router\n"
             )
-    out.write(
-        "\nEach host needs its own identity's file (the router: users.txt and "
-        "router.password; the operator's machine: operator.password); keep them 0600.\n"
-    )
+    if args.mode == "mtls":
+        hosts = ", ".join(args.router_host or DEFAULT_ROUTER_HOSTS)
+        out.write(
+            f"\nThe router's certificate names {hosts}: every tls/ endpoint that connects to "
+            "a router must use one of these (--router-host adds more). Each host needs "
+            "ca.pem and its own identities' .pem and .key (keep the .key files 0600); keep "
+            f"ca.key off the robot. Certificates expire in {args.days} days.\n"
+        )
+    else:
+        out.write(
+            "\nEach host needs its own identity's file (the router: users.txt and "
+            "router.password; the operator's machine: operator.password); keep them 0600.\n"
+        )
     return 0
 
 
 def add_security_command(sub: Any) -> None:
     """Add ``security init`` to the ``flipper`` sub-command parser."""
-    p = sub.add_parser("security", help="credentials of the Zenoh network (usrpwd)")
+    p = sub.add_parser("security", help="credentials of the Zenoh network (mtls or usrpwd)")
     ssub = p.add_subparsers(dest="security_command", metavar="SECCOMMAND", required=True)
     q = ssub.add_parser(
         "init",
-        help="make a credentials directory: one password per identity, the router's users.txt",
+        help="make a credentials directory: a CA and one certificate per identity (mtls), "
+        "or one password per identity and the router's users.txt (usrpwd)",
     )
     q.add_argument("dir", metavar="DIR", help="the credentials directory (created, 0700)")
+    q.add_argument(
+        "--mode",
+        choices=("mtls", "usrpwd"),
+        default="mtls",
+        help="mtls (default: encrypted links, both ends authenticated, router links "
+        "allowed) or usrpwd",
+    )
+    q.add_argument(
+        "--router-host",
+        action="append",
+        metavar="HOST",
+        help="mtls: an address or DNS name the routers are reached by (repeatable; "
+        f"default {' and '.join(DEFAULT_ROUTER_HOSTS)})",
+    )
+    q.add_argument(
+        "--days", type=int, default=DEFAULT_DAYS, help="mtls: certificate lifetime in days"
+    )
     q.add_argument("--config", metavar="FILE", help="the deployment it is for (checked)")
     q.add_argument("--force", action="store_true", help="replace existing credentials")
     q.set_defaults(func=_cmd_init)

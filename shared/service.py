@@ -5,8 +5,9 @@
   deployment file and the environment (``shared.deployment``).
 - :func:`zenoh_config` builds the session configuration: client mode behind the router by
   default, multicast scouting off, the lease from the deployment, and with ``[security]
-  mode = "usrpwd"`` the session's identity and password (the router: its user dictionary and
-  the access-control policy; ``shared.security``).
+  mode`` ``"mtls"`` or ``"usrpwd"`` the session's certificate or password (the router: also
+  its user dictionary or listening certificate, and the access-control policy;
+  ``shared.security``).
 - :func:`run_service` opens the session (failing fast when the router is unreachable),
   runs the service's body, which declares the liveliness token ``<prefix>/alive/<name>``
   (``ctx.ready()``) once it can serve, until
@@ -40,7 +41,7 @@ from shared.deployment import (
     load_deployment,
 )
 from shared.keys import Keys
-from shared.security import usrpwd_settings
+from shared.security import security_settings
 
 __all__ = [
     "GcPauseLog",
@@ -143,7 +144,7 @@ def zenoh_config(
 ) -> zenoh.Config:
     """A zenoh configuration for a service (or, with ``mode="router"``, the router).
 
-    ``identity`` is who the session authenticates as under ``[security] mode = "usrpwd"``:
+    ``identity`` is who the session authenticates as under ``[security] mode`` mtls/usrpwd:
     a service's name, ``"router"`` for the router; None: the router when ``mode`` is
     ``"router"``, else the operator (``[security] identity``, default ``operator``).
     Raises :class:`DeploymentError` when its credentials file is missing.
@@ -154,7 +155,7 @@ def zenoh_config(
         identity = "router" if eff_mode == "router" else (cfg.security.identity or OPERATOR)
     # only a router session holds the dictionary and the policy: on a client, the policy
     # would judge its own link to the router (no username there: everything denied)
-    secure = usrpwd_settings(cfg, identity, router=eff_mode == "router")
+    secure = security_settings(cfg, identity, router=eff_mode == "router")
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(eff_mode))
     conf.insert_json5(
@@ -177,11 +178,16 @@ def open_session(conf: zenoh.Config, what: str) -> zenoh.Session:
         return zenoh.open(conf)
     except zenoh.ZError as exc:
         user = json.loads(conf.get_json("transport/auth/usrpwd/user"))
-        hint = (
-            f" (the router is unreachable, or it refused the credentials of {user!r})"
-            if user
-            else ""
-        )
+        cert = json.loads(conf.get_json("transport/link/tls/connect_certificate"))
+        if user:
+            hint = f" (the router is unreachable, or it refused the credentials of {user!r})"
+        elif cert:
+            hint = (
+                f" (the router is unreachable, is not a tls/ endpoint, or refused the "
+                f"certificate {cert}: another deployment's CA?)"
+            )
+        else:
+            hint = ""
         raise RuntimeError(f"{what}: cannot open the zenoh session: {exc}{hint}") from None
 
 

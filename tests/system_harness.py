@@ -116,7 +116,8 @@ def stack(
 ) -> Iterator[Stack]:
     """Start ``services`` (router first) on a free port; yields a :class:`Stack`."""
     port = free_port()
-    full_env = local_env(port, **(sections or {}))
+    tls = (env or {}).get("FLIPPER_SECURITY__MODE") == "mtls"
+    full_env = local_env(port, tls=tls, **(sections or {}))
     full_env.update(env or {})
     spec = LaunchSpec(
         services=[ServiceSpec(name=n, command=[COMMANDS[n]]) for n in services],
