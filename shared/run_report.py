@@ -76,6 +76,7 @@ __all__ = [
     "period_stats",
     "run_summary",
     "sample_and_hold",
+    "save_figure",
     "target_indices",
     "write_run_report",
 ]
@@ -560,9 +561,13 @@ def run_summary(
     final_tolerance: float = DEFAULT_FINAL_TOLERANCE,
     corridor: float = DEFAULT_CORRIDOR,
     analysis: RunAnalysis | None = None,
+    follower_states: bool = True,
 ) -> dict[str, Any]:
     """The run's summary (JSON-ready: numbers, None where undefined); see the module docstring
-    for ``success``. Lengths in m, angles in rad, periods in ms, rates in Hz."""
+    for ``success``. Lengths in m, angles in rad, periods in ms, rates in Hz.
+
+    ``follower_states`` False: the log's follower reported no done / stopped states (the
+    authors' runs): those two checks are None and ``success`` is the others alone."""
     a = analysis if analysis is not None else analyse_run(plan_doc, log, robot)
     states = set(log.status_state)
     last_o = a.plan_q[-1, OX : OZ + 1]
@@ -574,9 +579,9 @@ def run_summary(
     else:
         final_error = final_error_xy = final_s = None
     max_lateral = _max_abs(a.lateral)
-    checks = {
-        "reached_done": STATE_DONE in states,
-        "never_stopped": STATE_STOPPED not in states,
+    checks: dict[str, bool | None] = {
+        "reached_done": STATE_DONE in states if follower_states else None,
+        "never_stopped": STATE_STOPPED not in states if follower_states else None,
         "final_position": final_error is not None and final_error <= final_tolerance,
         "corridor": max_lateral is not None and max_lateral <= corridor,
     }
@@ -586,7 +591,7 @@ def run_summary(
         final_target = int(log.status_target_index[np.argsort(log.status_t, kind="stable")[-1]])
     summary: dict[str, Any] = {
         "schema": SUMMARY_SCHEMA,
-        "success": all(checks.values()),
+        "success": all(v for v in checks.values() if v is not None),
         "checks": checks,
         "final_state": _final_state(log),
         "stop_reasons": _stop_reasons(log),
@@ -651,7 +656,7 @@ def _jsonable(v: Any, where: str) -> Any:
 # figures
 
 
-def _save(fig: Figure, path: Path) -> None:
+def save_figure(fig: Figure, path: Path) -> None:
     """Render ``fig`` to ``path`` as PNG, atomically."""
     tmp = path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp.png"
     try:
@@ -661,6 +666,9 @@ def _save(fig: Figure, path: Path) -> None:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+_save = save_figure
 
 
 def _legend(ax: Axes, **kwargs: Any) -> None:
@@ -721,9 +729,12 @@ def _mark_states(axes: Sequence[Axes], log: RunLog, *, label_on: Axes | None) ->
 
 def _headline(summary: Mapping[str, Any], plan_doc: Mapping[str, Any]) -> str:
     ok = "SUCCESS" if summary["success"] else "FAILED"
-    failed = [k for k, v in summary["checks"].items() if not v]
+    failed = [k for k, v in summary["checks"].items() if v is False]
     if failed:
         ok += " (" + ", ".join(failed) + ")"
+    moot = [k for k, v in summary["checks"].items() if v is None]
+    if moot:
+        ok += " (not applicable: " + ", ".join(moot) + ")"
     reasons = summary["stop_reasons"]
     if reasons:
         ok += "; stop reasons: " + ", ".join(reasons)
@@ -1173,6 +1184,7 @@ def write_run_report(
     corridor: float = DEFAULT_CORRIDOR,
     emap: ElevationMap | None = None,
     save_log: bool = False,
+    follower_states: bool = True,
 ) -> dict[str, Any]:
     """Write the run report into ``out_dir`` (created if missing) and return its summary.
 
@@ -1196,6 +1208,7 @@ def write_run_report(
         final_tolerance=final_tolerance,
         corridor=corridor,
         analysis=analysis,
+        follower_states=follower_states,
     )
     clash = sorted((set(summary) | {"figures", "warnings"}) & set(extra_clean))
     if clash:
