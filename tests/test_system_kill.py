@@ -5,7 +5,9 @@ Per service, what the robot does, then the service restarted (seen again by live
 and a new run that succeeds:
 
 - servo driver: nothing commands the motors; the simulated motors' own watchdog (as the
-  XM430s' Bus Watchdog) stops the tracks; the follower stops (servo_stale);
+  XM430s' Bus Watchdog) stops the tracks, and in the wire-level world (the production
+  Dynamixel driver on an emulated XM430 bus) the servos' own Bus Watchdog does; the follower
+  stops (servo_stale);
 - mapper and planner: the run in progress goes on to ``done`` on the plan it holds; while
   they are gone a plan query gets no answer and an execute that needs a plan is refused;
 - sim: the world is gone; the follower stops on its stale inputs and the servo driver
@@ -27,6 +29,7 @@ import time
 import pytest
 
 from shared.codec import decode, encode
+from shared.demo import free_port, wire_env
 from shared.messages import (
     ErrorReply,
     ExecuteRequest,
@@ -82,9 +85,12 @@ def _new_run_succeeds(st: Stack, status: Collector, since: float = 0.0) -> None:
     assert_run_done(st, status.snapshot(), run_id)
 
 
+@pytest.mark.parametrize("wire", [False, True], ids=["sim-motors", "wire-bus-watchdog"])
 @rerun_if_host_froze
-def test_servo_driver_killed_the_motors_stop_themselves() -> None:
-    with stack(sections=SECTIONS) as st:
+def test_servo_driver_killed_the_motors_stop_themselves(wire: bool) -> None:
+    env = wire_env(free_port()) if wire else None
+    with stack(env=env, sections=SECTIONS) as st:
+        assert st.cfg.sim.wire is wire
         status = Collector(st.session, st.keys.follower_status)
         poses = Collector(st.session, st.keys.tracker_pose)
         try:
@@ -93,7 +99,9 @@ def test_servo_driver_killed_the_motors_stop_themselves() -> None:
             t_kill = time.monotonic()
             dt = _stop_time(poses, t_kill)
             s = run_end(status, run_id, 5)
-            print(f"servo driver killed: the robot stopped {1e3 * dt:.0f} ms later ({s.reason})")
+            what = "the servos' Bus Watchdog" if wire else "the simulated motors' watchdog"
+            ms = 1e3 * dt
+            print(f"servo driver killed: {what} stopped the robot {ms:.0f} ms later ({s.reason})")
             assert s.state == "stopped" and s.reason and s.reason.startswith("servo_stale"), s
             assert dt <= MARGIN * STOP_DEADLINE, dt
             st.launcher.restart("servo_driver")
