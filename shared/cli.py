@@ -165,6 +165,9 @@ def _build_parser() -> argparse.ArgumentParser:
     from shared.report_cli import add_report_command
 
     add_report_command(sub)
+    from shared.experiment import add_experiment_command
+
+    add_experiment_command(sub)
     return parser
 
 

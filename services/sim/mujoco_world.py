@@ -133,6 +133,11 @@ class MujocoWorld:
         return np.asarray(self.data.qpos[self._joint_q], dtype=np.float64).copy()
 
     @property
+    def flipper_torques(self) -> FloatArray:
+        """The flipper servos' torques now (4,) N m, alpha_l, alpha_r, beta_l, beta_r."""
+        return np.asarray(self.data.actuator_force[self._act], dtype=np.float64).copy()
+
+    @property
     def track_speeds(self) -> FloatArray:
         return self._tracks.copy()
 
