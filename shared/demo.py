@@ -25,8 +25,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from shared.host_stalls import HostStallWatch, Stall, stalls_overlapping
 from shared.keys import Keys
 from shared.messages import (
@@ -228,42 +226,24 @@ def run_demo(
     return summary
 
 
-RENDER_FRAMES = 6  # images in the physics run's rendered strip
-
-
 def _add_rendered_view(summary: dict[str, Any], run_log: Any, cfg: Any, out: Path) -> None:
-    """render.png: the robot in the MuJoCo world at RENDER_FRAMES moments of the run (from
-    the recorded poses and flipper angles); a failure to render is a report warning."""
+    """render.png and render.gif: the robot in the MuJoCo world during the run (from the
+    recorded poses and flipper angles); a failure to render is a report warning."""
     from services.sim.mjcf import physics_settings
-    from services.sim.render import render_frames, write_strip
+    from services.sim.render import render_run
     from shared.maps import load_map
     from shared.plan_io import write_json_atomic
     from shared.robot import load_robot
 
     sc = cfg.sim
-    valid = np.flatnonzero(run_log.pose_valid)
-    if valid.size == 0 or run_log.state_t.size == 0:
-        summary["warnings"].append("render.png not made: no valid pose or servo state recorded")
-    else:
-        pick = valid[np.linspace(0, valid.size - 1, RENDER_FRAMES).round().astype(int)]
-        at = np.searchsorted(run_log.state_t, run_log.pose_t[pick]).clip(
-            0, run_log.state_t.size - 1
+    try:
+        emap = load_map(sc.map, (sc.start[0], sc.start[1]), (sc.start[0] + 1.5, sc.start[1]))
+        summary["figures"] += render_run(
+            run_log, emap, load_robot(sc.robot), physics_settings(sc), out
         )
-        try:
-            emap = load_map(sc.map, (sc.start[0], sc.start[1]), (sc.start[0] + 1.5, sc.start[1]))
-            frames = render_frames(
-                emap,
-                load_robot(sc.robot),
-                physics_settings(sc),
-                run_log.pose_position[pick],
-                run_log.pose_quaternion[pick],
-                run_log.state_flippers[at],
-            )
-            write_strip(frames, out / "render.png")
-            summary["figures"].append("render.png")
-        except Exception as exc:  # noqa: BLE001 - any renderer failure is reported, not fatal
-            log.warning("render.png not made: %s", exc)
-            summary["warnings"].append(f"render.png not made: {exc}")
+    except Exception as exc:  # noqa: BLE001 - any renderer failure is reported, not fatal
+        log.warning("render.png not made: %s", exc)
+        summary["warnings"].append(f"render.png / render.gif not made: {exc}")
     write_json_atomic(out / "summary.json", summary)
 
 

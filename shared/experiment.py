@@ -319,16 +319,22 @@ def _run_job(
     result, log = _run(doc, job.case, job.friction, (lateral, yaw), settings, seed)
     result.update({"variant": job.variant, "start": job.k, "settings": settings.key()})
     if report:
+        from services.sim.mjcf import physics_settings
+        from services.sim.render import render_run
+        from shared.deployment import SimConfig
+        from shared.maps import load_map
         from shared.robot import load_robot
         from shared.run_report import write_run_report
 
-        write_run_report(
-            doc,
-            log,
-            load_robot(None),
-            out / "cases" / job.case.slug,
-            extra={"experiment_run": job.path(out).name},
-        )
+        case_dir = out / "cases" / job.case.slug
+        robot = load_robot(None)
+        write_run_report(doc, log, robot, case_dir, extra={"experiment_run": job.path(out).name})
+        sc = SimConfig(**{**settings.sim, "physics": "mujoco", "friction": job.friction})
+        emap = load_map(job.case.spec, (0.0, 0.0), (settings.goal, 0.0))
+        try:
+            render_run(log, emap, robot, physics_settings(sc), case_dir)
+        except ValueError as exc:  # nothing valid recorded: the report says what it has
+            result["render"] = f"not made: {exc}"
     path = job.path(out)
     path.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(path, result)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -177,3 +178,46 @@ def test_rendered_frames_show_the_robot() -> None:
     raised = np.abs(frames[1].astype(int) - frames[0].astype(int)).mean()
     moved = np.abs(frames[2].astype(int) - frames[0].astype(int)).mean()
     assert raised > 2.0 * moved, (raised, moved)
+
+
+def test_a_recorded_run_renders_to_a_strip_and_an_animation(tmp_path: Path) -> None:
+    """render_run: render.png (the strip) and render.gif (a looping animation whose frames
+    are the run's moments in order: the flippers rise, so consecutive frames differ)."""
+    from PIL import Image
+
+    from services.sim.render import render_run
+    from shared.pose import rigid_body_pose
+    from shared.run_report import RunLog
+
+    n = 30
+    xs = np.linspace(0.1, 0.6, n)
+    pos, quat = zip(
+        *(rigid_body_pose(np.array([x, 0.0, 0.035]), 0.0, 0.0, 0.0, ROBOT) for x in xs),
+        strict=True,
+    )
+    t = np.arange(n) * 0.1
+    log = RunLog.empty()
+    log = RunLog(
+        **{
+            **{f: getattr(log, f) for f in log.__dataclass_fields__},
+            "pose_t": t,
+            "pose_position": np.array(pos),
+            "pose_quaternion": np.array(quat),
+            "pose_valid": np.ones(n, bool),
+            "state_t": t,
+            "state_track_left": np.zeros(n),
+            "state_track_right": np.zeros(n),
+            "state_flippers": np.repeat(np.linspace(0.0, 0.9, n)[:, None], 4, axis=1),
+        }
+    )
+    written = render_run(log, FLAT, ROBOT, PhysicsSettings(), tmp_path, gif_frames=5)
+    assert written == ["render.png", "render.gif"]
+    gif = Image.open(tmp_path / "render.gif")
+    assert gif.n_frames == 5 and gif.info.get("loop") == 0
+    frames = []
+    for i in range(gif.n_frames):
+        gif.seek(i)
+        frames.append(np.asarray(gif.convert("RGB"), dtype=int))
+    assert all(np.abs(a - b).mean() > 0.5 for a, b in zip(frames, frames[1:], strict=False))
+    with pytest.raises(ValueError, match="no valid pose"):
+        render_run(RunLog.empty(), FLAT, ROBOT, PhysicsSettings(), tmp_path)

@@ -80,3 +80,70 @@ def write_strip(frames: NDArray[np.uint8], path: Path) -> None:
 
     strip = np.concatenate(list(frames), axis=1)
     plt.imsave(path, strip)
+
+
+GIF_FRAMES = 40  # images in the animation
+GIF_FPS = 8.0
+
+
+def write_gif(frames: NDArray[np.uint8], path: Path, fps: float = GIF_FPS) -> None:
+    """The frames as a looping GIF at ``fps`` (Pillow, which matplotlib brings)."""
+    from PIL import Image
+
+    if frames.shape[0] == 0:
+        raise ValueError("no frames to animate")
+    images = [Image.fromarray(f) for f in frames]
+    tmp = path.parent / f".{path.name}.tmp.gif"
+    try:
+        images[0].save(
+            tmp,
+            save_all=True,
+            append_images=images[1:],
+            duration=int(round(1000.0 / fps)),
+            loop=0,
+        )
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def render_run(
+    run_log: object,
+    emap: ElevationMap,
+    robot: RobotModel,
+    settings: PhysicsSettings,
+    out: Path,
+    *,
+    strip_frames: int = 6,
+    gif_frames: int = GIF_FRAMES,
+) -> list[str]:
+    """``render.png`` (``strip_frames`` moments side by side) and ``render.gif`` (``gif_frames``
+    moments) of a recorded run (a ``shared.run_report.RunLog``: its valid poses and the
+    measured flippers at their times) in ``out``; the file names written. ValueError when
+    the log has no valid pose or no servo state."""
+    log = run_log
+    valid = np.flatnonzero(log.pose_valid)  # type: ignore[attr-defined]
+    state_t = log.state_t  # type: ignore[attr-defined]
+    if valid.size == 0 or state_t.size == 0:
+        raise ValueError("no valid pose or servo state recorded")
+    written = []
+    for name, n in (("render.png", strip_frames), ("render.gif", gif_frames)):
+        if n <= 0:
+            continue
+        pick = valid[np.linspace(0, valid.size - 1, n).round().astype(int)]
+        at = np.searchsorted(state_t, log.pose_t[pick]).clip(0, state_t.size - 1)  # type: ignore[attr-defined]
+        frames = render_frames(
+            emap,
+            robot,
+            settings,
+            log.pose_position[pick],  # type: ignore[attr-defined]
+            log.pose_quaternion[pick],  # type: ignore[attr-defined]
+            log.state_flippers[at],  # type: ignore[attr-defined]
+        )
+        if name.endswith(".png"):
+            write_strip(frames, out / name)
+        else:
+            write_gif(frames, out / name)
+        written.append(name)
+    return written
