@@ -280,7 +280,22 @@ def cog_xy(ck: Checker, q: FloatArray) -> FloatArray:
 
 
 def margins_from_parts(parts: list[PartEval], cog: FloatArray) -> FloatArray:
-    """Exact stability margins (U,) from the touching points of all parts of U configs."""
+    """Exact stability margins (U,) from the touching points of all parts of U configs:
+    ``exact_margin`` of each configuration, in one compiled loop
+    (``shared.stability_kernels.margins_kernel``)."""
+    from shared.stability_kernels import margins_kernel
+
+    xy = np.ascontiguousarray(np.concatenate([p.touch_xy for p in parts], axis=1), np.float64)
+    mask = np.ascontiguousarray(np.concatenate([p.touch_mask for p in parts], axis=1), np.bool_)
+    c = np.ascontiguousarray(cog, np.float64)
+    out = np.empty(c.shape[0])
+    margins_kernel(xy, mask, c, out)
+    return out
+
+
+def margins_from_parts_numpy(parts: list[PartEval], cog: FloatArray) -> FloatArray:
+    """``margins_from_parts`` one configuration at a time with ``exact_margin`` (scipy's
+    ConvexHull): the reference the tests compare against."""
     xy = np.concatenate([p.touch_xy for p in parts], axis=1)
     mask = np.concatenate([p.touch_mask for p in parts], axis=1)
     return np.array([exact_margin(xy[i, mask[i]], cog[i]) for i in range(cog.shape[0])])

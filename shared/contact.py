@@ -544,8 +544,9 @@ def tilted_first_contact_numpy(
 
 def warm_up() -> float:
     """Compile (or load from numba's cache) the kernels behind ``segment_gaps``,
-    ``tilted_first_contact`` and ``roll_first_contact`` on a tiny input; returns the seconds
-    it took. A service calls it before it says it is ready, so no query pays for it."""
+    ``tilted_first_contact``, ``roll_first_contact`` and the stability margins on a tiny
+    input; returns the seconds it took. A service calls it before it says it is ready, so
+    no query pays for it."""
     import time
 
     t0 = time.perf_counter()
@@ -555,4 +556,7 @@ def warm_up() -> float:
     segment_gaps(g, p, p + x, 0.005)
     tilted_first_contact(g, p, x, z, 0.02, np.array([-1.0]), np.array([1.0]))
     roll_first_contact(g, p, x, y, 0.02, 0.02, np.array([1.0]), 0.01)
+    from shared.stability_kernels import margins_kernel
+
+    margins_kernel(np.zeros((1, 1, 2)), np.ones((1, 1), bool), np.zeros((1, 2)), np.empty(1))
     return time.perf_counter() - t0
