@@ -10,7 +10,7 @@ part already touches at the top of its range ("contact above the upper limit").
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -19,15 +19,28 @@ FloatArray = NDArray[np.float64]
 _BIG = 1.0e3  # metres: height used for unknown / outside cells (a blocking column)
 _EDGE = 1.0e-9  # metres: tolerance of boundary comparisons
 _ON_EDGE = 1.0e-7  # cells: a point this near a cell boundary lies on it
+BLOCK = 8  # cells: side of the blocks whose maxima let the roll kernel skip cells
 
 
 @dataclass(frozen=True)
 class Grid:
-    """An inflated map for sampling: ``d`` (rows, cols), rows = y, cols = x."""
+    """An inflated map for sampling: ``d`` (rows, cols), rows = y, cols = x. ``d`` must
+    not change while the grid is in use (its block maxima are computed once)."""
 
     d: FloatArray
     resolution: float
     origin: tuple[float, float]
+    _blocks: dict[int, FloatArray] = field(
+        default_factory=dict, init=False, repr=False, compare=False
+    )
+
+    def blocks(self, size: int = BLOCK) -> FloatArray:
+        """``block_max`` of ``d``, computed on first use for each block size."""
+        b = self._blocks.get(size)
+        if b is None:
+            b = block_max(self.d, size)
+            self._blocks[size] = b
+        return b
 
     def lookup(self, row: NDArray[np.intp], col: NDArray[np.intp]) -> FloatArray:
         """D at integer cells; +_BIG for unknown or outside cells. Any shape."""
@@ -49,6 +62,19 @@ class Grid:
         col = np.rint((x - self.origin[0]) / self.resolution)
         row = np.rint((y - self.origin[1]) / self.resolution)
         return (row >= 0) & (row < self.d.shape[0]) & (col >= 0) & (col < self.d.shape[1])
+
+
+def block_max(d: FloatArray, size: int) -> FloatArray:
+    """The highest D of each ``size`` x ``size`` block of cells, (ceil(rows / size),
+    ceil(cols / size)): block (i, j) holds the cells [i size, (i + 1) size) x [j size,
+    (j + 1) size). Unknown cells count as the blocking height _BIG, as do the cells past the
+    grid's edge in the last blocks (as every cell outside the grid does)."""
+    rows, cols = d.shape
+    br, bc = -(-rows // size), -(-cols // size)
+    pad = np.full((br * size, bc * size), _BIG)
+    pad[:rows, :cols] = np.where(np.isnan(d), _BIG, d)
+    out = pad.reshape(br, size, bc, size).max(axis=(1, 3))
+    return np.ascontiguousarray(out, dtype=np.float64)
 
 
 # --------------------------------------------------------------------------------------------
@@ -290,9 +316,11 @@ def roll_first_contact(
     width: float,
     upper: FloatArray,
     eps: float,
+    block: int = BLOCK,
 ) -> FloatArray:
     """The roll of first contact (see ``roll_first_contact_numpy``, the vectorised
-    reference, for the definition); a compiled loop over each pivot's cells."""
+    reference, for the definition); a compiled loop over each pivot's cells that skips the
+    ``block`` x ``block`` blocks of cells that cannot change the result."""
     from shared.contact_kernels import roll_first_contact_kernel
 
     p = _points(p_ref)
@@ -303,6 +331,8 @@ def roll_first_contact(
     out = np.empty(n)
     roll_first_contact_kernel(
         *_grid_args(grid),
+        grid.blocks(block),
+        int(block),
         p,
         u,
         v,

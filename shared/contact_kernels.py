@@ -385,12 +385,45 @@ def tilted_first_contact_kernel(
         out[i] = best
 
 
+@njit(cache=True, inline="always")
+def _roll_row_cols(
+    yc: float,
+    uhx: float,
+    uhy: float,
+    vx: float,
+    vy: float,
+    slack: float,
+    base_length: float,
+    width: float,
+    eps: float,
+    pxi: float,
+    ox: float,
+    h: float,
+    c0: int,
+    w: int,
+) -> tuple[int, int]:
+    """The columns of one row the rolled rectangle's horizontal sweep may keep."""
+    xlo, xhi = _restrict(-np.inf, np.inf, uhx, yc * uhy, -slack, base_length + slack)
+    xlo, xhi = _restrict(xlo, xhi, vx, yc * vy, eps - h, width + h)
+    return _col_range(xlo, xhi, pxi, ox, h, c0, w)
+
+
+@njit(cache=True, inline="always")
+def _atan2_bound(y_hi: float, x_lo: float, x_hi: float) -> float:
+    """An upper bound of atan2(y, x) over y <= y_hi and 0 < x_lo <= x <= x_hi."""
+    if y_hi >= 0.0:
+        return np.arctan2(y_hi, x_lo) + 1e-9
+    return np.arctan2(y_hi, x_hi) + 1e-9
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def roll_first_contact_kernel(
     d: np.ndarray,
     h: float,
     ox: float,
     oy: float,
+    bmax: np.ndarray,
+    bs: int,
     p: np.ndarray,
     u: np.ndarray,
     v: np.ndarray,
@@ -401,13 +434,29 @@ def roll_first_contact_kernel(
     out: np.ndarray,
 ) -> None:
     """``shared.contact.roll_first_contact`` for reference S2s p (N, 3), axes u (N, 3),
-    across vectors v (N, 3) and upper limits (N,); writes out (N,)."""
+    across vectors v (N, 3) and upper limits (N,); writes out (N,).
+
+    ``bmax`` (ceil(rows / bs), ceil(cols / bs)) holds the highest D of each bs x bs block of
+    cells (``shared.contact.block_max``). The result is the maximum over every kept cell's
+    sub-samples, so the cells may be visited in any order: block by block, the blocks with
+    the highest bound on their elevation first, stopping when no block left can raise the
+    maximum (nor reach ``upper``, where a contact blocks). The bound holds for every
+    sub-sample of the block, with a margin far above rounding: the same cells decide.
+    """
     n = p.shape[0]
     radius = 0.5 * np.hypot(base_length, width) + h
     w = int(np.ceil(radius / h)) + 1
     inset = 0.5 * h * (1.0 - 1e-6)
+    half = 0.5 * h
     sub_x = np.array([0.0, inset, inset, -inset, -inset])
     sub_y = np.array([0.0, inset, -inset, inset, -inset])
+    brows, bcols = bmax.shape
+    nb_max = (2 * w // bs + 2) ** 2
+    b_bound = np.empty(nb_max)
+    b_row = np.empty(nb_max, np.intp)
+    b_col = np.empty(nb_max, np.intp)
+    row_lo = np.empty(2 * w + 1, np.intp)
+    row_hi = np.empty(2 * w + 1, np.intp)
     for i in range(n):
         ux, uy, uz = u[i, 0], u[i, 1], u[i, 2]
         vx, vy, vz = v[i, 0], v[i, 1], v[i, 2]
@@ -426,55 +475,107 @@ def roll_first_contact_kernel(
         slack = width * abs(uz) + h
         up = upper[i]
         flat = abs(uz) < 1e-12
-        best = -np.inf
-        found = False
+        # the columns each row may keep (as the plain row by row scan visits them)
         for dr in range(-w, w + 1):
-            row = r0 + dr
-            yc = oy + row * h - pyi
-            # the rectangle's horizontal sweep, per row: only columns it may keep are visited
-            xlo, xhi = _restrict(-np.inf, np.inf, uhx, yc * uhy, -slack, base_length + slack)
-            xlo, xhi = _restrict(xlo, xhi, vx, yc * vy, eps - h, width + h)
-            col_lo, col_hi = _col_range(xlo, xhi, pxi, ox, h, c0, w)
-            for col in range(col_lo, col_hi + 1):
-                xc = ox + col * h - pxi
-                along = xc * uhx + yc * uhy
-                across = xc * vx + yc * vy
-                if not (
-                    along >= -slack
-                    and along <= base_length + slack
-                    and across >= eps - h
-                    and across <= width + h
-                ):
-                    continue
-                found = True
-                dz = _lookup(d, row, col) - pzi
-                for s in range(5):
-                    lx = xc + sub_x[s]
-                    ly = yc + sub_y[s]
-                    vt = lx * vx + ly * vy
-                    a0 = lx * ux + ly * uy
-                    n0 = lx * nx + ly * ny
-                    m = np.sqrt(max(width * width - vt * vt, 0.0))
-                    z_hi = min(dz, (m - n0) / nz)
-                    z_lo = (-m - n0) / nz
-                    if flat:
-                        a_ok = a0 >= 0 and a0 <= base_length
-                        za_lo = -np.inf if a_ok else np.inf
-                        za_hi = np.inf if a_ok else -np.inf
-                    else:
-                        za1 = (0.0 - a0) / uz
-                        za2 = (base_length - a0) / uz
-                        za_lo = min(za1, za2)
-                        za_hi = max(za1, za2)
-                    top = min(z_hi, za_hi)
-                    bottom = max(z_lo, za_lo)
-                    if not (vt > eps + _EDGE and vt <= width + _EDGE and top >= bottom):
+            yc = oy + (r0 + dr) * h - pyi
+            lo, hi = _roll_row_cols(
+                yc, uhx, uhy, vx, vy, slack, base_length, width, eps, pxi, ox, h, c0, w
+            )
+            row_lo[dr + w] = lo
+            row_hi[dr + w] = hi
+        # the blocks meeting those cells, each with a bound on its sub-samples' elevation
+        nb = 0
+        br_lo = (r0 - w) // bs
+        br_hi = (r0 + w) // bs
+        for br in range(br_lo, br_hi + 1):
+            ra = max(br * bs, r0 - w)
+            rb = min(br * bs + bs - 1, r0 + w)
+            cmin, cmax = c0 + w + 1, c0 - w - 1
+            for row in range(ra, rb + 1):
+                if row_lo[row - r0 + w] <= row_hi[row - r0 + w]:
+                    cmin = min(cmin, row_lo[row - r0 + w])
+                    cmax = max(cmax, row_hi[row - r0 + w])
+            if cmin > cmax:
+                continue
+            for bc in range(cmin // bs, cmax // bs + 1):
+                ca = max(bc * bs, cmin)
+                cb = min(bc * bs + bs - 1, cmax)
+                top = bmax[br, bc] if 0 <= br < brows and 0 <= bc < bcols else _BIG
+                bound = np.inf
+                if nz > 1e-9 and eps > 0.0:
+                    # the block's sub-samples lie in this box (relative to P)
+                    x0 = ox + ca * h - pxi - half
+                    x1 = ox + cb * h - pxi + half
+                    y0 = oy + ra * h - pyi - half
+                    y1 = oy + rb * h - pyi + half
+                    n_hi = max(x0 * nx, x1 * nx) + max(y0 * ny, y1 * ny)
+                    v_lo = min(x0 * vx, x1 * vx) + min(y0 * vy, y1 * vy) - 1e-9
+                    v_hi = max(x0 * vx, x1 * vx) + max(y0 * vy, y1 * vy) + 1e-9
+                    x_lo = max(v_lo, eps)
+                    x_hi = min(v_hi, width + 1e-8)
+                    if x_hi < x_lo or v_hi < eps:
+                        continue  # no sub-sample of the block is across the axis enough
+                    # e_hi = atan2(n0 + top nz, vt) with top <= D - pz
+                    y_hi = n_hi + (top - pzi) * nz + 1e-9
+                    bound = _atan2_bound(y_hi, x_lo, x_hi)
+                b_bound[nb] = bound
+                b_row[nb] = br
+                b_col[nb] = bc
+                nb += 1
+        order = np.argsort(-b_bound[:nb])
+        best = -np.inf
+        for t in range(nb):
+            j = order[t]
+            if best == np.inf:
+                break
+            if b_bound[j] < up and b_bound[j] <= best:
+                break  # neither this block nor any later one can change the maximum
+            br, bc = b_row[j], b_col[j]
+            ra = max(br * bs, r0 - w)
+            rb = min(br * bs + bs - 1, r0 + w)
+            for row in range(ra, rb + 1):
+                yc = oy + row * h - pyi
+                col_lo = max(row_lo[row - r0 + w], bc * bs)
+                col_hi = min(row_hi[row - r0 + w], bc * bs + bs - 1)
+                for col in range(col_lo, col_hi + 1):
+                    xc = ox + col * h - pxi
+                    along = xc * uhx + yc * uhy
+                    across = xc * vx + yc * vy
+                    if not (
+                        along >= -slack
+                        and along <= base_length + slack
+                        and across >= eps - h
+                        and across <= width + h
+                    ):
                         continue
-                    e_hi = np.arctan2(n0 + top * nz, vt)
-                    if e_hi >= up:
-                        e_lo = np.arctan2(n0 + bottom * nz, vt)
-                        if e_lo <= up:
-                            best = np.inf
-                    else:
-                        best = max(best, e_hi)
-        out[i] = best if found else -np.inf
+                    dz = _lookup(d, row, col) - pzi
+                    for s in range(5):
+                        lx = xc + sub_x[s]
+                        ly = yc + sub_y[s]
+                        vt = lx * vx + ly * vy
+                        a0 = lx * ux + ly * uy
+                        n0 = lx * nx + ly * ny
+                        m = np.sqrt(max(width * width - vt * vt, 0.0))
+                        z_hi = min(dz, (m - n0) / nz)
+                        z_lo = (-m - n0) / nz
+                        if flat:
+                            a_ok = a0 >= 0 and a0 <= base_length
+                            za_lo = -np.inf if a_ok else np.inf
+                            za_hi = np.inf if a_ok else -np.inf
+                        else:
+                            za1 = (0.0 - a0) / uz
+                            za2 = (base_length - a0) / uz
+                            za_lo = min(za1, za2)
+                            za_hi = max(za1, za2)
+                        top = min(z_hi, za_hi)
+                        bottom = max(z_lo, za_lo)
+                        if not (vt > eps + _EDGE and vt <= width + _EDGE and top >= bottom):
+                            continue
+                        e_hi = np.arctan2(n0 + top * nz, vt)
+                        if e_hi >= up:
+                            e_lo = np.arctan2(n0 + bottom * nz, vt)
+                            if e_lo <= up:
+                                best = np.inf
+                        else:
+                            best = max(best, e_hi)
+        out[i] = best

@@ -12,6 +12,8 @@ import pytest
 
 from shared.contact import (
     Grid,
+    _grid_args,
+    block_max,
     roll_first_contact,
     roll_first_contact_numpy,
     segment_gaps,
@@ -19,6 +21,7 @@ from shared.contact import (
     tilted_first_contact,
     tilted_first_contact_numpy,
 )
+from shared.contact_kernels import roll_first_contact_kernel
 from shared.kinematics import rotation
 
 
@@ -104,3 +107,104 @@ def test_roll_kernel_equals_numpy(seed: int) -> None:
     ref = roll_first_contact_numpy(g, p, u, v, 0.145, 0.12, up, 2 * h)
     got = roll_first_contact(g, p, u, v, 0.145, 0.12, up, 2 * h)
     _same(ref, got, 1e-9)
+
+
+def test_block_max_equals_brute_force() -> None:
+    rng = np.random.default_rng(7)
+    d = rng.uniform(-0.1, 0.1, (37, 50))
+    d[rng.random(d.shape) < 0.05] = np.nan
+    for size in (1, 3, 8, 64):
+        got = block_max(d, size)
+        assert got.shape == (-(-37 // size), -(-50 // size))
+        for i in range(got.shape[0]):
+            for j in range(got.shape[1]):
+                cells = d[i * size : (i + 1) * size, j * size : (j + 1) * size]
+                pad = cells.shape != (size, size)  # past the edge: blocking
+                want = 1.0e3 if (pad or np.isnan(cells).any()) else cells.max()
+                assert got[i, j] == want
+
+
+def _roll_inputs(
+    rng: np.random.Generator, g: Grid, n: int, on_plane: tuple[float, float, float] | None
+) -> tuple[np.ndarray, ...]:
+    """Pivots, axes, across vectors and upper limits over grid ``g``; with ``on_plane``
+    (c, gx, gy: D = c + gx x + gy y), pivots on the plane and axes in it, so that every cell's
+    elevation is zero up to rounding (the pruning's bound is as tight as it gets)."""
+    h = g.resolution
+    rows, cols = g.d.shape
+    # mostly far enough inside for the body to stay on the grid, some near the edges
+    x = g.origin[0] + cols * h * np.where(
+        rng.random(n) < 0.8, rng.uniform(0.4, 0.6, n), rng.random(n)
+    )
+    y = g.origin[1] + rows * h * np.where(
+        rng.random(n) < 0.8, rng.uniform(0.4, 0.6, n), rng.random(n)
+    )
+    yaw = rng.uniform(0, 2 * math.pi, n)
+    yaw[: n // 4] = rng.choice([0.0, 0.5 * math.pi, math.pi, -0.5 * math.pi], n // 4)
+    hx, hy = np.cos(yaw), np.sin(yaw)
+    if on_plane is None:
+        z = rng.uniform(0.0, 0.12, n)
+        pitch = rng.uniform(-0.6, 0.6, n)
+        pitch[:5] = 0.0
+    else:
+        c, gx, gy = on_plane
+        z = c + gx * x + gy * y
+        z[::3] += rng.choice([0.0, 0.003, 0.01], z[::3].size)
+        pitch = -np.arctan(gx * hx + gy * hy)  # nose down when the plane falls ahead
+    u = rotation(yaw, pitch, np.zeros(n))[:, :, 0]
+    v = np.column_stack([np.sin(yaw), -np.cos(yaw), np.zeros(n)])  # toward the right side
+    v[::2] *= -1.0
+    up = rng.uniform(0.3, 0.9, n)
+    up[::5] = 0.0  # blocked already at a level body
+    return np.column_stack([x, y, z]), u, v, up
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("block", [1, 3, 8])
+def test_roll_kernel_pruning_equals_numpy(seed: int, block: int) -> None:
+    """The block pruning on terrains where it is tight: flat and planar ground with the
+    body resting on it (every cell's elevation ties up to rounding), terraces (exact ties)
+    and random bumps, at block sizes that do and do not divide the grid."""
+    rng = np.random.default_rng(120 + seed)
+    h = 0.003
+    rows, cols = 150, 170
+    yy, xx = np.mgrid[0:rows, 0:cols] * h
+    kind = seed % 3
+    plane = None
+    if kind == 0:  # flat or planar
+        plane = (0.02, float(rng.choice([0.0, 0.2])), float(rng.choice([0.0, -0.1])))
+        d = plane[0] + plane[1] * xx + plane[2] * yy
+    elif kind == 1:  # terraces: exact ties between many cells
+        d = np.floor(xx / 0.05) * 0.005 + np.floor(yy / 0.07) * 0.003
+    else:
+        d = rng.uniform(0.0, 0.03, (rows, cols))
+    d[:12, :12][rng.random((12, 12)) < 0.3] = np.nan  # unknown cells in one corner only
+    g = Grid(d, h, (0.0, 0.0))
+    p, u, v, up = (np.ascontiguousarray(a) for a in _roll_inputs(rng, g, 80, plane))
+    ref = roll_first_contact_numpy(g, p, u, v, 0.145, 0.12, up, 2 * h)
+    got = roll_first_contact(g, p, u, v, 0.145, 0.12, up, 2 * h, block=block)
+    # bit for bit what the kernel gives when it visits every cell (block maxima of +inf
+    # bound nothing), and as close to the numpy reference as the plain scan always was
+    every = np.empty(p.shape[0])
+    roll_first_contact_kernel(
+        *_grid_args(g),
+        np.full_like(g.blocks(block), np.inf),
+        block,
+        p,
+        u,
+        v,
+        0.145,
+        0.12,
+        up,
+        2 * h,
+        every,
+    )
+    assert np.array_equal(every, got)
+    _same(ref, got, 1e-9)
+    assert np.isfinite(ref).any() and np.isposinf(ref).any()
+    # the pruning is at work here: block maxima too low by 1 cm change results
+    low = np.empty(p.shape[0])
+    roll_first_contact_kernel(
+        *_grid_args(g), g.blocks(block) - 0.01, block, p, u, v, 0.145, 0.12, up, 2 * h, low
+    )
+    assert not np.array_equal(low, got)
