@@ -19,7 +19,7 @@ FloatArray = NDArray[np.float64]
 _BIG = 1.0e3  # metres: height used for unknown / outside cells (a blocking column)
 _EDGE = 1.0e-9  # metres: tolerance of boundary comparisons
 _ON_EDGE = 1.0e-7  # cells: a point this near a cell boundary lies on it
-BLOCK = 8  # cells: side of the blocks whose maxima let the roll kernel skip cells
+BLOCK = 8  # cells: side of the blocks whose maxima let the contact kernels skip cells
 
 
 @dataclass(frozen=True)
@@ -333,6 +333,7 @@ def roll_first_contact(
         *_grid_args(grid),
         grid.blocks(block),
         int(block),
+        True,
         p,
         u,
         v,
@@ -448,9 +449,11 @@ def tilted_first_contact(
     length: float,
     lower: FloatArray,
     upper: FloatArray,
+    block: int = BLOCK,
 ) -> FloatArray:
     """First contact angle in a tilted plane (see ``tilted_first_contact_numpy``, the
-    vectorised reference, for the definition); a compiled loop over each pivot's cells."""
+    vectorised reference, for the definition); a compiled loop over each pivot's cells that
+    skips the ``block`` x ``block`` blocks of cells that cannot change the result."""
     from shared.contact_kernels import tilted_first_contact_kernel
 
     p = _points(pivots)
@@ -458,6 +461,9 @@ def tilted_first_contact(
     out = np.empty(n)
     tilted_first_contact_kernel(
         *_grid_args(grid),
+        grid.blocks(block),
+        int(block),
+        True,
         p,
         _owned(e1, (n, 3)),
         _owned(e2, (n, 3)),

@@ -234,12 +234,106 @@ def segment_gaps_kernel(
             touch_xy[i, 1, 1] = ay
 
 
+@njit(cache=True, inline="always")
+def _tilted_cell(
+    cx: float,
+    cy: float,
+    hx: float,
+    hy: float,
+    dd: float,
+    ll: float,
+    centre: float,
+    a_0: np.ndarray,
+    a_1: np.ndarray,
+    bb: np.ndarray,
+    px: np.ndarray,
+    py: np.ndarray,
+    cand: np.ndarray,
+    rel: np.ndarray,
+) -> tuple[bool, float, float, bool]:
+    """The column over the rectangle centred at (cx, cy) (relative to the pivot), of half
+    sides hx, hy and top dd, cut by the plane whose half-plane normals are a_0, a_1, within
+    the disc of squared radius ll: whether any vertex is in it, and the vertices' largest and
+    smallest angle relative to ``centre`` (made continuous when they straddle the back),
+    and whether they did straddle. bb, px, py, cand, rel are scratch."""
+    tol = 1e-9
+    bb[0] = hx - cx
+    bb[1] = cx + hx
+    bb[2] = hy - cy
+    bb[3] = cy + hy
+    bb[4] = dd
+    m = 0
+    for ii in range(5):
+        for jj in range(ii + 1, 5):
+            det = a_0[ii] * a_1[jj] - a_1[ii] * a_0[jj]
+            if abs(det) > 1e-12:
+                vx = (bb[ii] * a_1[jj] - bb[jj] * a_1[ii]) / det
+                vy = (a_0[ii] * bb[jj] - a_0[jj] * bb[ii]) / det
+                px[m] = vx
+                py[m] = vy
+                cand[m] = vx * vx + vy * vy <= ll * (1 + 1e-12)
+            else:
+                px[m] = 0.0
+                py[m] = 0.0
+                cand[m] = False
+            m += 1
+    for ii in range(5):
+        an = np.hypot(a_0[ii], a_1[ii])
+        if an > 1e-12:
+            d0 = bb[ii] / an
+            x0 = a_0[ii] / an * d0
+            y0 = a_1[ii] / an * d0
+            rr = ll - d0 * d0
+            sq = np.sqrt(max(rr, 0.0))
+            tx, ty = -a_1[ii] / an, a_0[ii] / an
+            px[10 + ii] = x0 + sq * tx
+            py[10 + ii] = y0 + sq * ty
+            px[15 + ii] = x0 - sq * tx
+            py[15 + ii] = y0 - sq * ty
+            cand[10 + ii] = rr >= 0
+            cand[15 + ii] = rr >= 0
+        else:
+            cand[10 + ii] = False
+            cand[15 + ii] = False
+    any_c = False
+    rmax = -np.inf
+    rmin = np.inf
+    for q in range(20):
+        if not cand[q]:
+            continue
+        for jj in range(5):
+            if a_0[jj] * px[q] + a_1[jj] * py[q] > bb[jj] + tol * (1 + abs(bb[jj])):
+                cand[q] = False
+                break
+        if not cand[q]:
+            continue
+        x = np.arctan2(py[q], px[q]) - centre
+        r = np.arctan2(np.sin(x), np.cos(x))
+        rel[q] = r
+        any_c = True
+        rmax = max(rmax, r)
+        rmin = min(rmin, r)
+    straddle = any_c and rmax > 0.5 * np.pi and rmin < -0.5 * np.pi
+    if straddle:
+        rmax = -np.inf
+        rmin = np.inf
+        for q in range(20):
+            if cand[q]:
+                r = rel[q] + 2 * np.pi if rel[q] < 0 else rel[q]
+                rmax = max(rmax, r)
+                rmin = min(rmin, r)
+    return any_c, rmax, rmin, straddle
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def tilted_first_contact_kernel(
     d: np.ndarray,
     h: float,
     ox: float,
     oy: float,
+    bmax: np.ndarray,
+    bs: int,
+    prune: bool,
     p: np.ndarray,
     e1: np.ndarray,
     e2: np.ndarray,
@@ -249,7 +343,16 @@ def tilted_first_contact_kernel(
     out: np.ndarray,
 ) -> None:
     """``shared.contact.tilted_first_contact`` for pivots p (N, 3) with plane axes e1, e2
-    (N, 3) and angle ranges lower, upper (N,); writes out (N,)."""
+    (N, 3) and angle ranges lower, upper (N,); writes out (N,).
+
+    ``bmax`` holds the highest D of each bs x bs block of cells (``shared.contact.block_max``).
+    The result is the maximum over the kept cells' contributions, so cells may be visited in
+    any order: block by block, the blocks first whose column (the block's rectangle up to its
+    highest D, grown by 1e-6 m, in a disc grown by 1e-6) has the largest vertex angle, which
+    bounds the angle of every cell in it; stopping when no block left can raise the maximum
+    nor reach ``upper``. Blocks near the pivot, or whose vertices span nearly a half turn or
+    come near the back of the range, are never skipped. ``prune`` False visits every cell (the
+    tests' reference for the pruning)."""
     n = p.shape[0]
     w = int(np.ceil((length + h) / h)) + 1
     dcx = np.empty(4)
@@ -268,9 +371,17 @@ def tilted_first_contact_kernel(
     cand = np.empty(20, np.bool_)
     rel = np.empty(20)
     half = 0.5 * h
-    tol = 1e-9
     ll = length * length
+    grow = 1e-6
+    ll_block = (length + grow) * (length + grow)
     reach = np.empty(4)
+    brows, bcols = bmax.shape
+    nb_max = (2 * w // bs + 2) ** 2
+    b_bound = np.empty(nb_max)
+    b_row = np.empty(nb_max, np.intp)
+    b_col = np.empty(nb_max, np.intp)
+    row_lo = np.empty(2 * w + 1, np.intp)
+    row_hi = np.empty(2 * w + 1, np.intp)
     for i in range(n):
         pxi, pyi, pzi = p[i, 0], p[i, 1], p[i, 2]
         a1x, a1y, a1z = e1[i, 0], e1[i, 1], e1[i, 2]
@@ -284,104 +395,118 @@ def tilted_first_contact_kernel(
         centre = 0.5 * (lower[i] + upper[i])
         lo_r = lower[i] - centre
         hi_r = upper[i] - centre
-        best = -np.inf
         # half-plane normals do not depend on the cell
         a_0[0], a_1[0] = -a1x, -a2x
         a_0[1], a_1[1] = a1x, a2x
         a_0[2], a_1[2] = -a1y, -a2y
         a_0[3], a_1[3] = a1y, a2y
         a_0[4], a_1[4] = a1z, a2z
+        # the prefilter's octagon, per row: only columns it may keep are visited
         for dr in range(-w, w + 1):
-            row = r0 + dr
-            cy = oy + row * h - pyi
-            # the prefilter's octagon, per row: only columns it may keep are visited
+            cy = oy + (r0 + dr) * h - pyi
             xlo, xhi = -np.inf, np.inf
             for k in range(4):
                 xlo, xhi = _restrict(xlo, xhi, dcx[k], cy * dcy[k], -reach[k], reach[k])
-            col_lo, col_hi = _col_range(xlo, xhi, pxi, ox, h, c0, w)
-            for col in range(col_lo, col_hi + 1):
-                dc = col - c0
-                if abs(dr) <= 1 and abs(dc) <= 1:
-                    continue
-                cx = ox + col * h - pxi
-                keep = True
-                for k in range(4):
-                    if abs(cx * dcx[k] + cy * dcy[k]) > reach[k]:
-                        keep = False
-                        break
-                if not keep:
-                    continue
-                dd = _lookup(d, row, col) - pzi
-                bb[0] = half - cx
-                bb[1] = cx + half
-                bb[2] = half - cy
-                bb[3] = cy + half
-                bb[4] = dd
-                m = 0
-                for ii in range(5):
-                    for jj in range(ii + 1, 5):
-                        det = a_0[ii] * a_1[jj] - a_1[ii] * a_0[jj]
-                        if abs(det) > 1e-12:
-                            vx = (bb[ii] * a_1[jj] - bb[jj] * a_1[ii]) / det
-                            vy = (a_0[ii] * bb[jj] - a_0[jj] * bb[ii]) / det
-                            px[m] = vx
-                            py[m] = vy
-                            cand[m] = vx * vx + vy * vy <= ll * (1 + 1e-12)
-                        else:
-                            px[m] = 0.0
-                            py[m] = 0.0
-                            cand[m] = False
-                        m += 1
-                for ii in range(5):
-                    an = np.hypot(a_0[ii], a_1[ii])
-                    if an > 1e-12:
-                        d0 = bb[ii] / an
-                        x0 = a_0[ii] / an * d0
-                        y0 = a_1[ii] / an * d0
-                        rr = ll - d0 * d0
-                        sq = np.sqrt(max(rr, 0.0))
-                        tx, ty = -a_1[ii] / an, a_0[ii] / an
-                        px[10 + ii] = x0 + sq * tx
-                        py[10 + ii] = y0 + sq * ty
-                        px[15 + ii] = x0 - sq * tx
-                        py[15 + ii] = y0 - sq * ty
-                        cand[10 + ii] = rr >= 0
-                        cand[15 + ii] = rr >= 0
-                    else:
-                        cand[10 + ii] = False
-                        cand[15 + ii] = False
-                any_c = False
-                rmax = -np.inf
-                rmin = np.inf
-                for q in range(20):
-                    if not cand[q]:
+            lo, hi = _col_range(xlo, xhi, pxi, ox, h, c0, w)
+            row_lo[dr + w] = lo
+            row_hi[dr + w] = hi
+        # the blocks meeting those cells, each with a bound on its cells' angles
+        nb = 0
+        for br in range((r0 - w) // bs, (r0 + w) // bs + 1):
+            ra = max(br * bs, r0 - w)
+            rb = min(br * bs + bs - 1, r0 + w)
+            cmin, cmax = c0 + w + 1, c0 - w - 1
+            for row in range(ra, rb + 1):
+                if row_lo[row - r0 + w] <= row_hi[row - r0 + w]:
+                    cmin = min(cmin, row_lo[row - r0 + w])
+                    cmax = max(cmax, row_hi[row - r0 + w])
+            if cmin > cmax:
+                continue
+            for bc in range(cmin // bs, cmax // bs + 1):
+                ca = max(bc * bs, cmin)
+                cb = min(bc * bs + bs - 1, cmax)
+                top = bmax[br, bc] if 0 <= br < brows and 0 <= bc < bcols else _BIG
+                bound = np.inf
+                near = (
+                    abs(br * bs + 0.5 * (bs - 1) - r0) <= 0.5 * bs + 2
+                    and abs(bc * bs + 0.5 * (bs - 1) - c0) <= 0.5 * bs + 2
+                )
+                if prune and not near:
+                    x0 = ox + ca * h - pxi - half
+                    x1 = ox + cb * h - pxi + half
+                    y0 = oy + ra * h - pyi - half
+                    y1 = oy + rb * h - pyi + half
+                    any_c, rmax, rmin, straddle = _tilted_cell(
+                        0.5 * (x0 + x1),
+                        0.5 * (y0 + y1),
+                        0.5 * (x1 - x0) + grow,
+                        0.5 * (y1 - y0) + grow,
+                        top - pzi + grow,
+                        ll_block,
+                        centre,
+                        a_0,
+                        a_1,
+                        bb,
+                        px,
+                        py,
+                        cand,
+                        rel,
+                    )
+                    if not any_c:
+                        continue  # no cell of the block has a vertex in the disc
+                    # a convex set missing the pivot spans less than a half turn, from one
+                    # vertex to another: when the vertices span less (and keep off the back),
+                    # that is the set's span, and its cells' angles lie in it
+                    if (
+                        not straddle
+                        and rmax - rmin < np.pi - 1e-3
+                        and rmin > -np.pi + 1e-3
+                        and rmax < np.pi - 1e-3
+                    ):
+                        bound = rmax + 1e-7
+                b_bound[nb] = bound
+                b_row[nb] = br
+                b_col[nb] = bc
+                nb += 1
+        order = np.argsort(-b_bound[:nb])
+        best = -np.inf
+        for t in range(nb):
+            j = order[t]
+            if best == np.inf:
+                break
+            bound = b_bound[j]
+            if bound < hi_r and (bound < lo_r or bound + centre <= best):
+                break  # neither this block nor any later one can change the maximum
+            br, bc = b_row[j], b_col[j]
+            ra = max(br * bs, r0 - w)
+            rb = min(br * bs + bs - 1, r0 + w)
+            for row in range(ra, rb + 1):
+                dr = row - r0
+                cy = oy + row * h - pyi
+                col_lo = max(row_lo[dr + w], bc * bs)
+                col_hi = min(row_hi[dr + w], bc * bs + bs - 1)
+                for col in range(col_lo, col_hi + 1):
+                    dc = col - c0
+                    if abs(dr) <= 1 and abs(dc) <= 1:
                         continue
-                    for jj in range(5):
-                        if a_0[jj] * px[q] + a_1[jj] * py[q] > bb[jj] + tol * (1 + abs(bb[jj])):
-                            cand[q] = False
+                    cx = ox + col * h - pxi
+                    keep = True
+                    for k in range(4):
+                        if abs(cx * dcx[k] + cy * dcy[k]) > reach[k]:
+                            keep = False
                             break
-                    if not cand[q]:
+                    if not keep:
                         continue
-                    x = np.arctan2(py[q], px[q]) - centre
-                    r = np.arctan2(np.sin(x), np.cos(x))
-                    rel[q] = r
-                    any_c = True
-                    rmax = max(rmax, r)
-                    rmin = min(rmin, r)
-                if not any_c:
-                    continue
-                if rmax > 0.5 * np.pi and rmin < -0.5 * np.pi:
-                    rmax = -np.inf
-                    rmin = np.inf
-                    for q in range(20):
-                        if cand[q]:
-                            r = rel[q] + 2 * np.pi if rel[q] < 0 else rel[q]
-                            rmax = max(rmax, r)
-                            rmin = min(rmin, r)
-                if rmax >= hi_r and rmin <= hi_r:
-                    best = np.inf
-                elif rmax < hi_r and rmax >= lo_r:
-                    best = max(best, rmax + centre)
+                    dd = _lookup(d, row, col) - pzi
+                    any_c, rmax, rmin, _ = _tilted_cell(
+                        cx, cy, half, half, dd, ll, centre, a_0, a_1, bb, px, py, cand, rel
+                    )
+                    if not any_c:
+                        continue
+                    if rmax >= hi_r and rmin <= hi_r:
+                        best = np.inf
+                    elif rmax < hi_r and rmax >= lo_r:
+                        best = max(best, rmax + centre)
         out[i] = best
 
 
@@ -424,6 +549,7 @@ def roll_first_contact_kernel(
     oy: float,
     bmax: np.ndarray,
     bs: int,
+    prune: bool,
     p: np.ndarray,
     u: np.ndarray,
     v: np.ndarray,
@@ -442,6 +568,7 @@ def roll_first_contact_kernel(
     the highest bound on their elevation first, stopping when no block left can raise the
     maximum (nor reach ``upper``, where a contact blocks). The bound holds for every
     sub-sample of the block, with a margin far above rounding: the same cells decide.
+    ``prune`` False visits every cell (the tests' reference for the pruning).
     """
     n = p.shape[0]
     radius = 0.5 * np.hypot(base_length, width) + h
@@ -502,7 +629,7 @@ def roll_first_contact_kernel(
                 cb = min(bc * bs + bs - 1, cmax)
                 top = bmax[br, bc] if 0 <= br < brows and 0 <= bc < bcols else _BIG
                 bound = np.inf
-                if nz > 1e-9 and eps > 0.0:
+                if prune and nz > 1e-9 and eps > 0.0:
                     # the block's sub-samples lie in this box (relative to P)
                     x0 = ox + ca * h - pxi - half
                     x1 = ox + cb * h - pxi + half

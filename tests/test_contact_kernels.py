@@ -21,7 +21,7 @@ from shared.contact import (
     tilted_first_contact,
     tilted_first_contact_numpy,
 )
-from shared.contact_kernels import roll_first_contact_kernel
+from shared.contact_kernels import roll_first_contact_kernel, tilted_first_contact_kernel
 from shared.kinematics import rotation
 
 
@@ -183,13 +183,14 @@ def test_roll_kernel_pruning_equals_numpy(seed: int, block: int) -> None:
     p, u, v, up = (np.ascontiguousarray(a) for a in _roll_inputs(rng, g, 80, plane))
     ref = roll_first_contact_numpy(g, p, u, v, 0.145, 0.12, up, 2 * h)
     got = roll_first_contact(g, p, u, v, 0.145, 0.12, up, 2 * h, block=block)
-    # bit for bit what the kernel gives when it visits every cell (block maxima of +inf
-    # bound nothing), and as close to the numpy reference as the plain scan always was
+    # bit for bit what the kernel gives when it visits every cell, and as close to the numpy
+    # reference as the plain scan always was
     every = np.empty(p.shape[0])
     roll_first_contact_kernel(
         *_grid_args(g),
-        np.full_like(g.blocks(block), np.inf),
+        g.blocks(block),
         block,
+        False,
         p,
         u,
         v,
@@ -205,6 +206,63 @@ def test_roll_kernel_pruning_equals_numpy(seed: int, block: int) -> None:
     # the pruning is at work here: block maxima too low by 1 cm change results
     low = np.empty(p.shape[0])
     roll_first_contact_kernel(
-        *_grid_args(g), g.blocks(block) - 0.01, block, p, u, v, 0.145, 0.12, up, 2 * h, low
+        *_grid_args(g), g.blocks(block) - 0.01, block, True, p, u, v, 0.145, 0.12, up, 2 * h, low
+    )
+    assert not np.array_equal(low, got)
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("block", [1, 3, 8])
+def test_tilted_kernel_pruning_equals_numpy(seed: int, block: int) -> None:
+    """The block pruning of the flipper contact where it is tight: flippers of a body resting
+    on flat or planar ground (the cells ahead tie up to rounding or exactly), on terraces and
+    on random bumps, front and rear, level and rolled, at several block sizes."""
+    rng = np.random.default_rng(200 + seed)
+    h = 0.003
+    rows, cols = 120, 130
+    yy, xx = np.mgrid[0:rows, 0:cols] * h
+    kind = seed % 3
+    if kind == 0:
+        gx = float(rng.choice([0.0, 0.25]))
+        d = 0.02 + gx * xx
+    elif kind == 1:
+        d = np.floor(xx / 0.04) * 0.01 + np.floor(yy / 0.09) * 0.004
+    else:
+        d = rng.uniform(0.0, 0.04, (rows, cols))
+    d[:10, :10][rng.random((10, 10)) < 0.3] = np.nan  # unknown cells in one corner only
+    g = Grid(d, h, (0.0, 0.0))
+    n = 120
+    frac = np.where(rng.random((n, 2)) < 0.85, rng.uniform(0.3, 0.7, (n, 2)), rng.random((n, 2)))
+    x, y = frac[:, 0] * cols * h, frac[:, 1] * rows * h
+    yaw = rng.uniform(0, 2 * math.pi, n)
+    yaw[: n // 3] = rng.choice([0.0, 0.5 * math.pi, math.pi], n // 3)
+    slope = 0.25 if kind == 0 else 0.0
+    pitch = -np.arctan(slope * np.cos(yaw))  # along the ground when it is planar
+    pitch[n // 2 :] += rng.uniform(-0.4, 0.4, n - n // 2)
+    roll = np.where(rng.random(n) < 0.5, 0.0, rng.uniform(-0.5, 0.5, n))
+    i = np.clip(np.rint(y / h).astype(int), 0, rows - 1)
+    j = np.clip(np.rint(x / h).astype(int), 0, cols - 1)
+    z = np.nan_to_num(d[i, j], nan=0.05) + np.where(rng.random(n) < 0.6, 0.0, 0.01)
+    r = rotation(yaw, pitch, roll)
+    sign = np.where(rng.random(n) < 0.5, 1.0, -1.0)[:, None]  # front or rear flipper
+    p = np.column_stack([x, y, z])
+    e1 = np.ascontiguousarray(sign * r[:, :, 0])
+    e2 = np.ascontiguousarray(r[:, :, 2])
+    lo = np.full(n, math.radians(-90))
+    hi = np.full(n, math.radians(56))
+    hi[::4] = rng.uniform(0.2, 1.2, n // 4)
+    ref = tilted_first_contact_numpy(g, p, e1, e2, 0.135, lo, hi)
+    got = tilted_first_contact(g, p, e1, e2, 0.135, lo, hi, block=block)
+    every = np.empty(n)
+    tilted_first_contact_kernel(
+        *_grid_args(g), g.blocks(block), block, False, p, e1, e2, 0.135, lo, hi, every
+    )
+    assert np.array_equal(every, got)
+    _same(ref, got, 1e-9)
+    assert np.isfinite(ref).sum() > n // 4
+    # the pruning is at work here: block maxima too low by 1 cm change results
+    low = np.empty(n)
+    tilted_first_contact_kernel(
+        *_grid_args(g), g.blocks(block) - 0.01, block, True, p, e1, e2, 0.135, lo, hi, low
     )
     assert not np.array_equal(low, got)
