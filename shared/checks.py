@@ -119,6 +119,17 @@ class Checker:
 
     def _support(self, xy: FloatArray, mask: NDArray[np.bool_]) -> FloatArray:
         """Support function (U, K) of the touching points only; -inf where none touch."""
+        from shared.stability_kernels import group_max_kernel
+
+        out = np.full((xy.shape[0], self.dirs.shape[0]), -np.inf)
+        iu, ip = np.nonzero(mask)
+        if iu.size:
+            proj = np.ascontiguousarray(xy[iu, ip] @ self.dirs.T)
+            group_max_kernel(proj, iu.astype(np.intp), out)
+        return out
+
+    def _support_numpy(self, xy: FloatArray, mask: NDArray[np.bool_]) -> FloatArray:
+        """``_support`` with numpy's reduceat: the reference the tests compare against."""
         out = np.full((xy.shape[0], self.dirs.shape[0]), -np.inf)
         iu, ip = np.nonzero(mask)
         if iu.size:

@@ -592,7 +592,8 @@ def warm_up() -> float:
     segment_gaps(g, p, p + x, 0.005)
     tilted_first_contact(g, p, x, z, 0.02, np.array([-1.0]), np.array([1.0]))
     roll_first_contact(g, p, x, y, 0.02, 0.02, np.array([1.0]), 0.01)
-    from shared.stability_kernels import margins_kernel
+    from shared.stability_kernels import group_max_kernel, margins_kernel
 
     margins_kernel(np.zeros((1, 1, 2)), np.ones((1, 1), bool), np.zeros((1, 2)), np.empty(1))
+    group_max_kernel(np.zeros((1, 2)), np.zeros(1, np.intp), np.full((1, 2), -np.inf))
     return time.perf_counter() - t0

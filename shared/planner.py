@@ -243,7 +243,7 @@ class Planner:
         pcost = self.checker.cost(poses)
         order = np.lexsort((np.round(np.abs(poses[:, ROLL]), 9), np.round(pcost, 12)))
         # the cheapest pose of each bucket first, the others only if those fail
-        _, first = np.unique(_buckets(self.cfg, poses[order]), axis=0, return_index=True)
+        first, _ = _unique_rows(_buckets(self.cfg, poses[order]))
         lead = np.zeros(order.size, bool)
         lead[first] = True
         order = np.concatenate([order[lead], order[~lead]])
@@ -289,8 +289,8 @@ class Planner:
         ffail = np.zeros(children.shape[0], np.int16)
         for j, col in enumerate(FLIPPERS):
             key = np.column_stack([pose_of, np.round(children[:, col], 9)])
-            uk, inv = np.unique(key, axis=0, return_inverse=True)
-            inv = inv.reshape(-1)
+            first_k, inv = _unique_rows(key)
+            uk = key[first_k]
             sk = skeleton(poses[uk[:, 0].astype(np.intp)], self.robot)
             part = ck.flipper_part(sk, j, uk[:, 1])
             clear = np.minimum(clear, part.clearance[inv])
@@ -593,7 +593,7 @@ class Planner:
         # whose parent has the lowest accumulated cost
         order = np.argsort(prev.total[p_], kind="stable")
         key = np.column_stack([m_[order], np.round(q[order][:, fl], 9)])
-        _, first = np.unique(key, axis=0, return_index=True)
+        first, _ = _unique_rows(key)
         sel = order[np.sort(first)]
         return q[sel], p_[sel], m_[sel], f_[sel]
 
@@ -817,6 +817,26 @@ def _dedup(values: FloatArray, quantum: float) -> FloatArray:
     v = v[np.isfinite(v)]
     _, first = np.unique(np.floor(v / quantum + 0.5), return_index=True)
     return np.sort(v[first])
+
+
+def _unique_rows(key: FloatArray) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """What ``np.unique(key, axis=0, return_index=True, return_inverse=True)`` gives for rows
+    (N, C): the index of each distinct row's first occurrence, the distinct rows in
+    lexicographic order (first column first), and each row's distinct row (N,). A stable
+    lexsort instead of numpy's sort of the rows as records, several times faster; rows with
+    NaN go to np.unique itself."""
+    n = key.shape[0]
+    if n == 0 or not np.isfinite(key).all():
+        _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+        return np.asarray(first, np.intp), np.asarray(inv, np.intp).reshape(-1)
+    order = np.lexsort(key.T[::-1])
+    s = key[order]
+    new = np.empty(n, bool)
+    new[0] = True
+    new[1:] = (s[1:] != s[:-1]).any(axis=1)
+    inv = np.empty(n, np.intp)
+    inv[order] = np.cumsum(new) - 1
+    return order[new], inv
 
 
 def _tie_end(rank: NDArray[np.float64], stop: int) -> int:

@@ -147,3 +147,16 @@ def margins_kernel(xy: np.ndarray, mask: np.ndarray, cog: np.ndarray, out: np.nd
             pts[j, 1] = y
             k += 1
         out[u] = hull_margin(pts[:k], cog[u, 0], cog[u, 1], hull)
+
+
+@njit(cache=True, nogil=True)
+def group_max_kernel(values: np.ndarray, owner: np.ndarray, out: np.ndarray) -> None:
+    """out[owner[m]] = max(out[owner[m]], values[m]) row by row: values (M, K), owner (M,)
+    indices into out (U, K), which holds the starting values (e.g. -inf). The maximum of each
+    owner's rows, exactly (the maximum does not round)."""
+    for m in range(values.shape[0]):
+        o = owner[m]
+        for k in range(values.shape[1]):
+            v = values[m, k]
+            if v > out[o, k]:
+                out[o, k] = v

@@ -158,3 +158,21 @@ def test_refusal_says_where_and_why(what: str) -> None:
     assert (r.assessment.fail == 0).all()
     if what == "unknown":
         assert np.isfinite(r.assessment.clearance).all()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_unique_rows_equals_numpy_unique(seed: int) -> None:
+    """The planner's row dedup gives np.unique(axis=0)'s first indices and inverse: keys with
+    many duplicates, -0.0 beside 0.0, one column and several, and NaN (numpy's own path)."""
+    from shared.planner import _unique_rows
+
+    rng = np.random.default_rng(500 + seed)
+    for cols in (1, 2, 6):
+        key = rng.integers(-3, 4, (400, cols)).astype(np.float64) * 0.5
+        key[rng.random(key.shape) < 0.1] = -0.0
+        if seed == 3:
+            key[::37, 0] = np.nan
+        _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+        got_first, got_inv = _unique_rows(key)
+        assert np.array_equal(got_first, first)
+        assert np.array_equal(got_inv, inv.reshape(-1))

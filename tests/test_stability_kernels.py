@@ -53,3 +53,26 @@ def test_margins_kernel_equals_exact_margin(seed: int) -> None:
     clear = np.abs(ref) > 1e-12
     assert (np.sign(ref[clear]) == np.sign(got[clear])).all()
     assert (got > 0).any() and (got < 0).any()  # both inside and outside were drawn
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_support_equals_reduceat(seed: int) -> None:
+    """The checker's support function (compiled grouped maximum) against numpy's reduceat,
+    bit for bit: parts with no, one and many touching points, ties and -inf rows."""
+    from shared.checks import Checker
+    from shared.contact import Grid
+    from shared.planner_config import PlannerConfig
+    from shared.robot import load_robot
+
+    rng = np.random.default_rng(400 + seed)
+    ck = Checker(Grid(np.zeros((4, 4)), 0.003, (0.0, 0.0)), load_robot(), PlannerConfig())
+    u, p = 300, 6
+    xy = rng.uniform(-0.3, 0.3, (u, p, 2))
+    xy[::5, 1] = xy[::5, 0]  # repeated points: exact ties
+    xy[::7] = np.round(xy[::7], 2)
+    mask = rng.random((u, p)) < rng.uniform(0.0, 1.0, (u, 1))
+    mask[::11] = False
+    got = ck._support(xy, mask)
+    ref = ck._support_numpy(xy, mask)
+    assert np.array_equal(got, ref)
+    assert np.isneginf(got).all(axis=1).any() and np.isfinite(got).all(axis=1).any()
