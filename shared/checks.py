@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from shared.contact import Grid, SegmentGaps, segment_gaps
+from shared.contact import Grid, SegmentGaps, segment_gaps, segments_clear
 from shared.kinematics import FLIPPERS, OX, OZ, PITCH, ROLL, YAW, Skeleton, rotation, skeleton
 from shared.planner_config import PlannerConfig
 from shared.robot import RobotModel
@@ -251,19 +251,60 @@ class Checker:
         n = np.maximum(np.ceil(dang / cfg.sweep_angle), np.ceil(dpos / cfg.sweep_distance))
         return np.maximum(n, 1).astype(np.intp)
 
+    def _sweep_samples(self, qa: FloatArray, qb: FloatArray) -> tuple[NDArray[np.intp], FloatArray]:
+        """The interior samples (S, NQ) of the linear sweeps qa -> qb and their transition."""
+        counts = self.sweep_counts(qa, qb)
+        owner = np.repeat(np.arange(qa.shape[0]), counts - 1)
+        starts = np.cumsum(counts - 1) - (counts - 1)
+        k = np.arange(owner.size) - starts[owner] + 1
+        t = (k / counts[owner])[:, None]
+        return owner, qa[owner] + t * (qb[owner] - qa[owner])
+
+    def body_segments(self, q: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The segments a -> b (N * S, 3) of every part of configurations q, as ``parts``
+        evaluates them, S per configuration: left and right track, the belly's lines, then
+        the flippers alpha_l, alpha_r, beta_l, beta_r."""
+        sk = skeleton(q, self.robot)
+        g = self.robot.geometry
+        bb = self.belly_b[None, :, None]
+        starts = [sk.l2[:, None], sk.r2[:, None], sk.l2[:, None, :] + bb * (sk.r2 - sk.l2)[:, None]]
+        ends = [sk.l1[:, None], sk.r1[:, None], sk.l1[:, None, :] + bb * (sk.r1 - sk.l1)[:, None]]
+        for which, col in enumerate(FLIPPERS):
+            c, s_ = np.cos(q[:, col])[:, None], np.sin(q[:, col])[:, None]
+            if which < 2:
+                piv = sk.l1 if which == 0 else sk.r1
+                tip = piv + g.front_flipper_length * (c * sk.x_b + s_ * sk.z_b)
+            else:
+                piv = sk.l2 if which == 2 else sk.r2
+                tip = piv + g.rear_flipper_length * (-c * sk.x_b + s_ * sk.z_b)
+            starts.append(piv[:, None])
+            ends.append(tip[:, None])
+        a = np.concatenate(starts, axis=1).reshape(-1, 3)
+        b = np.concatenate(ends, axis=1).reshape(-1, 3)
+        return a, b
+
+    def sweep_ok(self, qa: FloatArray, qb: FloatArray) -> NDArray[np.bool_]:
+        """``sweep``'s ok (N,) alone, sooner: a sample fails when a part fails clearance,
+        meets an unknown cell or leaves the map, so every segment of every sample must be
+        clear (``shared.contact.segments_clear``, which need not traverse most of them)."""
+        owner, qi = self._sweep_samples(qa, qb)
+        if owner.size == 0:
+            return np.ones(qa.shape[0], bool)
+        a, b = self.body_segments(qi)
+        seg_ok = segments_clear(self.grid, a, b, self.cfg.eps, self.cfg.tol)
+        sample_ok = np.asarray(seg_ok.reshape(qi.shape[0], -1).all(axis=1))
+        bad = np.zeros(qa.shape[0], bool)
+        np.logical_or.at(bad, owner, ~sample_ok)
+        return ~bad
+
     def sweep(self, qa: FloatArray, qb: FloatArray) -> tuple[NDArray[np.bool_], FloatArray]:
         """Whether the body, interpolated linearly from qa to qb, stays out of the terrain.
 
         Returns (ok (N,), minimum clearance over the interior samples (N,)).
         """
-        counts = self.sweep_counts(qa, qb)
-        owner = np.repeat(np.arange(qa.shape[0]), counts - 1)
+        owner, qi = self._sweep_samples(qa, qb)
         if owner.size == 0:
             return np.ones(qa.shape[0], bool), np.full(qa.shape[0], np.inf)
-        starts = np.cumsum(counts - 1) - (counts - 1)
-        k = np.arange(owner.size) - starts[owner] + 1
-        t = (k / counts[owner])[:, None]
-        qi = qa[owner] + t * (qb[owner] - qa[owner])
         clear, fail = self.clearance_only(qi)
         worst = np.full(qa.shape[0], np.inf)
         np.minimum.at(worst, owner, clear)

@@ -205,6 +205,22 @@ def segment_gaps(grid: Grid, a: FloatArray, b: FloatArray, eps: float) -> Segmen
     return SegmentGaps(min_gap, unknown, outside, touch_xy, np.stack([touch, touch], axis=1))
 
 
+def segments_clear(
+    grid: Grid, a: FloatArray, b: FloatArray, eps: float, tol: float, block: int = BLOCK
+) -> NDArray[np.bool_]:
+    """Whether each segment a -> b (N, 3) is clear of the terrain and the map's holes:
+    ``segment_gaps``'s min_gap >= -tol and no unknown or outside cell (N,). Segments that
+    are clear by a margin over the ``block`` x ``block`` block maxima are not traversed."""
+    from shared.contact_kernels import segments_clear_kernel
+
+    a, b = _points(a), _points(b)
+    ok = np.empty(a.shape[0], bool)
+    segments_clear_kernel(
+        *_grid_args(grid), grid.blocks(block), int(block), True, a, b, float(eps), float(tol), ok
+    )
+    return ok
+
+
 def _grid_args(grid: Grid) -> tuple[FloatArray, float, float, float]:
     """The kernels' first four arguments: the heights as a read-only C-contiguous float64
     view (a copy only when not already so: always the same array type, so each kernel is
@@ -590,6 +606,7 @@ def warm_up() -> float:
     p = np.array([[0.01, 0.01, 0.0]])
     x, z, y = np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 0.0, 1.0]]), np.array([[0.0, 1.0, 0.0]])
     segment_gaps(g, p, p + x, 0.005)
+    segments_clear(g, p, p + x, 0.005, 0.002)
     tilted_first_contact(g, p, x, z, 0.02, np.array([-1.0]), np.array([1.0]))
     roll_first_contact(g, p, x, y, 0.02, 0.02, np.array([1.0]), 0.01)
     from shared.stability_kernels import group_max_kernel, margins_kernel

@@ -82,6 +82,140 @@ def _col_range(
     return max(lo, c0 - w), min(hi, c0 + w)
 
 
+@njit(cache=True, inline="always")
+def _segment_gap(
+    d: np.ndarray,
+    h: float,
+    ox: float,
+    oy: float,
+    ax: float,
+    ay: float,
+    az: float,
+    bx: float,
+    by: float,
+    bz: float,
+    eps: float,
+) -> tuple[float, bool, bool, float, float, float, float]:
+    """One segment a -> b of ``segment_gaps_kernel``: the minimum of z - D, whether it meets
+    an unknown or an outside cell, the first and last touching parameters (inf, -inf when
+    none) and the unit horizontal direction (dx, dy)."""
+    rows, cols = d.shape
+    hx, hy = bx - ax, by - ay
+    length = np.hypot(hx, hy)
+    flat = length < 1e-12
+    if flat:
+        dx, dy = 1.0, 0.0
+        slope = 0.0
+    else:
+        dx, dy = hx / length, hy / length
+        slope = (bz - az) / length
+    zmin_ab = min(az, bz)
+    cx0, sx, cmx = _first_crossing(ax, dx, ox, h)
+    cy0, sy, cmy = _first_crossing(ay, dy, oy, h)
+    kx, ky = 0, 0
+    tx = _crossing(cx0, sx, cmx, kx, ax, ox, h)
+    ty = _crossing(cy0, sy, cmy, ky, ay, oy, h)
+    gap = np.inf
+    unk = False
+    out = False
+    t_first = np.inf
+    t_last = -np.inf
+    prev = 0.0
+    first = True
+    while True:
+        if tx <= ty:
+            v = tx
+            kx += 1
+            tx = _crossing(cx0, sx, cmx, kx, ax, ox, h)
+        else:
+            v = ty
+            ky += 1
+            ty = _crossing(cy0, sy, cmy, ky, ay, oy, h)
+        if v < 0.0:
+            v = 0.0
+        last = v >= length
+        if last:
+            v = length
+        t_in, t_out = prev, v
+        prev = v
+        if t_out > t_in + 1e-12 or (first and flat):
+            mid = 0.5 * (t_in + t_out)
+            col = int(np.rint((ax + mid * dx - ox) / h))
+            row = int(np.rint((ay + mid * dy - oy) / h))
+            if row < 0 or row >= rows or col < 0 or col >= cols:
+                out = True
+            else:
+                dv = d[row, col]
+                if math.isnan(dv):
+                    unk = True
+                else:
+                    if flat:
+                        z_in = zmin_ab
+                        z_out = zmin_ab
+                    else:
+                        z_in = az + slope * t_in
+                        z_out = az + slope * t_out
+                    g = min(z_in, z_out) - dv
+                    if g < gap:
+                        gap = g
+                    thr = dv + eps
+                    ok_in = z_in <= thr
+                    ok_out = z_out <= thr
+                    if ok_in:
+                        t_first = min(t_first, t_in)
+                        t_last = max(t_last, t_in)
+                    if ok_out:
+                        t_first = min(t_first, t_out)
+                        t_last = max(t_last, t_out)
+                    if ok_in != ok_out:
+                        dz = z_out - z_in
+                        if abs(dz) < 1e-15:
+                            dz = 1.0
+                        f = (thr - z_in) / dz
+                        f = min(max(f, 0.0), 1.0)
+                        t_c = t_in + f * (t_out - t_in)
+                        t_first = min(t_first, t_c)
+                        t_last = max(t_last, t_c)
+        first = False
+        if last:
+            break
+    # the end points against every cell whose closed square holds them
+    for e in range(2):
+        if e == 0:
+            ex, ey, ez, et = ax, ay, az, 0.0
+        else:
+            ex, ey, ez, et = bx, by, bz, length
+        vr = (ey - oy) / h
+        vc = (ex - ox) / h
+        r_lo = int(np.rint(vr - _ON_EDGE))
+        r_hi = int(np.rint(vr + _ON_EDGE))
+        c_lo = int(np.rint(vc - _ON_EDGE))
+        c_hi = int(np.rint(vc + _ON_EDGE))
+        best = -np.inf
+        e_unk = False
+        e_out = False
+        for rr in (r_lo, r_hi):
+            for cc in (c_lo, c_hi):
+                if rr < 0 or rr >= rows or cc < 0 or cc >= cols:
+                    e_out = True
+                else:
+                    dv = d[rr, cc]
+                    if math.isnan(dv):
+                        e_unk = True
+                    elif dv > best:
+                        best = dv
+        unk = unk or e_unk
+        out = out or e_out
+        if not e_unk and not e_out:
+            g = ez - best
+            if g < gap:
+                gap = g
+            if ez <= best + eps:
+                t_first = min(t_first, et)
+                t_last = max(t_last, et)
+    return gap, unk, out, t_first, t_last, dx, dy
+
+
 @njit(cache=True, nogil=True)
 def segment_gaps_kernel(
     d: np.ndarray,
@@ -99,124 +233,12 @@ def segment_gaps_kernel(
 ) -> None:
     """``shared.contact.segment_gaps`` for segments a -> b (N, 3); writes the outputs
     min_gap (N,), unknown (N,), outside (N,), touch_xy (N, 2, 2) and touch (N,)."""
-    rows, cols = d.shape
     n = a.shape[0]
     for i in range(n):
         ax, ay, az = a[i, 0], a[i, 1], a[i, 2]
-        bx, by, bz = b[i, 0], b[i, 1], b[i, 2]
-        hx, hy = bx - ax, by - ay
-        length = np.hypot(hx, hy)
-        flat = length < 1e-12
-        if flat:
-            dx, dy = 1.0, 0.0
-            slope = 0.0
-        else:
-            dx, dy = hx / length, hy / length
-            slope = (bz - az) / length
-        zmin_ab = min(az, bz)
-        cx0, sx, cmx = _first_crossing(ax, dx, ox, h)
-        cy0, sy, cmy = _first_crossing(ay, dy, oy, h)
-        kx, ky = 0, 0
-        tx = _crossing(cx0, sx, cmx, kx, ax, ox, h)
-        ty = _crossing(cy0, sy, cmy, ky, ay, oy, h)
-        gap = np.inf
-        unk = False
-        out = False
-        t_first = np.inf
-        t_last = -np.inf
-        prev = 0.0
-        first = True
-        while True:
-            if tx <= ty:
-                v = tx
-                kx += 1
-                tx = _crossing(cx0, sx, cmx, kx, ax, ox, h)
-            else:
-                v = ty
-                ky += 1
-                ty = _crossing(cy0, sy, cmy, ky, ay, oy, h)
-            if v < 0.0:
-                v = 0.0
-            last = v >= length
-            if last:
-                v = length
-            t_in, t_out = prev, v
-            prev = v
-            if t_out > t_in + 1e-12 or (first and flat):
-                mid = 0.5 * (t_in + t_out)
-                col = int(np.rint((ax + mid * dx - ox) / h))
-                row = int(np.rint((ay + mid * dy - oy) / h))
-                if row < 0 or row >= rows or col < 0 or col >= cols:
-                    out = True
-                else:
-                    dv = d[row, col]
-                    if math.isnan(dv):
-                        unk = True
-                    else:
-                        if flat:
-                            z_in = zmin_ab
-                            z_out = zmin_ab
-                        else:
-                            z_in = az + slope * t_in
-                            z_out = az + slope * t_out
-                        g = min(z_in, z_out) - dv
-                        if g < gap:
-                            gap = g
-                        thr = dv + eps
-                        ok_in = z_in <= thr
-                        ok_out = z_out <= thr
-                        if ok_in:
-                            t_first = min(t_first, t_in)
-                            t_last = max(t_last, t_in)
-                        if ok_out:
-                            t_first = min(t_first, t_out)
-                            t_last = max(t_last, t_out)
-                        if ok_in != ok_out:
-                            dz = z_out - z_in
-                            if abs(dz) < 1e-15:
-                                dz = 1.0
-                            f = (thr - z_in) / dz
-                            f = min(max(f, 0.0), 1.0)
-                            t_c = t_in + f * (t_out - t_in)
-                            t_first = min(t_first, t_c)
-                            t_last = max(t_last, t_c)
-            first = False
-            if last:
-                break
-        # the end points against every cell whose closed square holds them
-        for e in range(2):
-            if e == 0:
-                ex, ey, ez, et = ax, ay, az, 0.0
-            else:
-                ex, ey, ez, et = bx, by, bz, length
-            vr = (ey - oy) / h
-            vc = (ex - ox) / h
-            r_lo = int(np.rint(vr - _ON_EDGE))
-            r_hi = int(np.rint(vr + _ON_EDGE))
-            c_lo = int(np.rint(vc - _ON_EDGE))
-            c_hi = int(np.rint(vc + _ON_EDGE))
-            best = -np.inf
-            e_unk = False
-            e_out = False
-            for rr in (r_lo, r_hi):
-                for cc in (c_lo, c_hi):
-                    if rr < 0 or rr >= rows or cc < 0 or cc >= cols:
-                        e_out = True
-                    else:
-                        dv = d[rr, cc]
-                        if math.isnan(dv):
-                            e_unk = True
-                        elif dv > best:
-                            best = dv
-            unk = unk or e_unk
-            out = out or e_out
-            if not e_unk and not e_out:
-                g = ez - best
-                if g < gap:
-                    gap = g
-                if ez <= best + eps:
-                    t_first = min(t_first, et)
-                    t_last = max(t_last, et)
+        gap, unk, out, t_first, t_last, dx, dy = _segment_gap(
+            d, h, ox, oy, ax, ay, az, b[i, 0], b[i, 1], b[i, 2], eps
+        )
         min_gap[i] = gap
         unknown[i] = unk
         outside[i] = out
@@ -232,6 +254,72 @@ def segment_gaps_kernel(
             touch_xy[i, 0, 1] = ay
             touch_xy[i, 1, 0] = ax
             touch_xy[i, 1, 1] = ay
+
+
+@njit(cache=True, nogil=True)
+def segments_clear_kernel(
+    d: np.ndarray,
+    h: float,
+    ox: float,
+    oy: float,
+    bmax: np.ndarray,
+    bs: int,
+    prune: bool,
+    a: np.ndarray,
+    b: np.ndarray,
+    eps: float,
+    tol: float,
+    ok: np.ndarray,
+) -> None:
+    """Whether each segment a -> b (N, 3) is clear: ``segment_gaps``'s min_gap >= -tol and
+    neither an unknown nor an outside cell; writes ok (N,).
+
+    ``bmax`` holds the highest D of each bs x bs block (``shared.contact.block_max``;
+    unknown and past-the-edge cells count as the blocking height). The segment as a whole, or
+    else each piece of it of at most one block's length, is clear for certain when its lowest
+    end is at least tol + 1e-9 above the highest block under its cells (one cell to spare on
+    each side), all inside the grid. Only segments not shown clear so are evaluated exactly
+    (as ``segment_gaps_kernel``), so ``ok`` is the same either way; ``prune`` False
+    evaluates every segment (the tests' reference)."""
+    rows, cols = d.shape
+    brows, bcols = bmax.shape
+    n = a.shape[0]
+    for i in range(n):
+        ax, ay, az = a[i, 0], a[i, 1], a[i, 2]
+        bx, by, bz = b[i, 0], b[i, 1], b[i, 2]
+        sure = False
+        if prune:
+            length = np.hypot(bx - ax, by - ay)
+            # the whole segment as one piece first, then pieces of one block's length
+            for pieces in (1, max(1, int(np.ceil(length / (bs * h))))):
+                sure = True
+                for j in range(pieces):
+                    t0 = j / pieces
+                    t1 = (j + 1) / pieces
+                    x0, x1 = ax + t0 * (bx - ax), ax + t1 * (bx - ax)
+                    y0, y1 = ay + t0 * (by - ay), ay + t1 * (by - ay)
+                    z_lo = min(az + t0 * (bz - az), az + t1 * (bz - az))
+                    c_lo = int(np.floor((min(x0, x1) - ox) / h)) - 1
+                    c_hi = int(np.ceil((max(x0, x1) - ox) / h)) + 1
+                    r_lo = int(np.floor((min(y0, y1) - oy) / h)) - 1
+                    r_hi = int(np.ceil((max(y0, y1) - oy) / h)) + 1
+                    if c_lo < 0 or r_lo < 0 or c_hi >= cols or r_hi >= rows:
+                        sure = False
+                        break
+                    top = -np.inf
+                    for br in range(r_lo // bs, min(r_hi // bs, brows - 1) + 1):
+                        for bc in range(c_lo // bs, min(c_hi // bs, bcols - 1) + 1):
+                            top = max(top, bmax[br, bc])
+                    if not z_lo - top >= -tol + 1e-9:
+                        sure = False
+                        break
+                if sure or pieces == 1 and length <= bs * h:
+                    break
+        if sure:
+            ok[i] = True
+            continue
+        gap, unk, out, _, _, _, _ = _segment_gap(d, h, ox, oy, ax, ay, az, bx, by, bz, eps)
+        ok[i] = not (gap < -tol or unk or out)
 
 
 @njit(cache=True, inline="always")

@@ -648,7 +648,7 @@ class Planner:
             # the support-function margin is an estimate: confirm it exactly
             ok = exact_margins(self.checker, children[idx]) >= cfg.min_stability_margin
             if prev is not None and ok.any():
-                sw, _ = self.checker.sweep(prev.q[parent[idx[ok]]], children[idx[ok]])
+                sw = self.checker.sweep_ok(prev.q[parent[idx[ok]]], children[idx[ok]])
                 stats["sweeps"] += int(ok.sum())
                 sel.sweep_failed += int((~sw).sum())
                 ok[np.nonzero(ok)[0][~sw]] = False

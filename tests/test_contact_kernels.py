@@ -13,15 +13,21 @@ import pytest
 from shared.contact import (
     Grid,
     _grid_args,
+    _points,
     block_max,
     roll_first_contact,
     roll_first_contact_numpy,
     segment_gaps,
     segment_gaps_numpy,
+    segments_clear,
     tilted_first_contact,
     tilted_first_contact_numpy,
 )
-from shared.contact_kernels import roll_first_contact_kernel, tilted_first_contact_kernel
+from shared.contact_kernels import (
+    roll_first_contact_kernel,
+    segments_clear_kernel,
+    tilted_first_contact_kernel,
+)
 from shared.kinematics import rotation
 
 
@@ -264,5 +270,55 @@ def test_tilted_kernel_pruning_equals_numpy(seed: int, block: int) -> None:
     low = np.empty(n)
     tilted_first_contact_kernel(
         *_grid_args(g), g.blocks(block) - 0.01, block, True, p, e1, e2, 0.135, lo, hi, low
+    )
+    assert not np.array_equal(low, got)
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("block", [1, 3, 8])
+def test_segments_clear_equals_segment_gaps(seed: int, block: int) -> None:
+    """``segments_clear`` against ``segment_gaps``' min_gap >= -tol with no unknown or outside
+    cell, and bit for bit against the kernel evaluating every segment: random terrains with
+    holes and edges, and flat ground with segments exactly at, just above and just below the
+    clearance tolerance (where the pruning's bound is tight)."""
+    rng = np.random.default_rng(600 + seed)
+    tol, eps = 0.002, 0.005
+    if seed % 2:
+        g = _grid(rng, stepped=seed % 3 == 0)
+    else:
+        g = Grid(np.full((60, 70), 0.03), 0.003, (0.0, 0.0))
+        g.d[:5, :5] = np.nan
+    h = g.resolution
+    rows, cols = g.d.shape
+    n = 600
+    a = np.column_stack(
+        [rng.uniform(-0.02, cols * h, n), rng.uniform(-0.02, rows * h, n), rng.uniform(0, 0.12, n)]
+    )
+    b = a + np.column_stack(
+        [rng.normal(0, 0.08, n), rng.normal(0, 0.08, n), rng.normal(0, 0.03, n)]
+    )
+    b[:30, :2] = a[:30, :2]  # vertical segments
+    b[30:90, 1] = a[30:90, 1]  # along x, as the tracks of a body heading along x
+    if seed % 2 == 0:  # level segments at the tolerance
+        level = 0.03 - tol + rng.choice([0.0, 1e-12, -1e-12, 1e-9, 2e-9, -1e-9], n)
+        a[90:400, 2] = level[90:400]
+        b[90:400, 2] = level[90:400]
+    sg = segment_gaps(g, a, b, eps)
+    ref = ~((sg.min_gap < -tol) | sg.unknown | sg.outside)
+    got = segments_clear(g, a, b, eps, tol, block=block)
+    every = np.empty(n, bool)
+    segments_clear_kernel(
+        *_grid_args(g), g.blocks(block), block, False, _points(a), _points(b), eps, tol, every
+    )
+    assert np.array_equal(ref, got)
+    assert np.array_equal(every, got)
+    assert got.any() and not got.all()
+    if seed % 2:
+        return  # holes almost everywhere: segments are rarely clear, by bound or exactly
+    # on the flat ground the pruning is at work: block maxima too low by 1 cm clear some that
+    # are not
+    low = np.empty(n, bool)
+    segments_clear_kernel(
+        *_grid_args(g), g.blocks(block) - 0.01, block, True, _points(a), _points(b), eps, tol, low
     )
     assert not np.array_equal(low, got)

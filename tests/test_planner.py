@@ -176,3 +176,26 @@ def test_unique_rows_equals_numpy_unique(seed: int) -> None:
         got_first, got_inv = _unique_rows(key)
         assert np.array_equal(got_first, first)
         assert np.array_equal(got_inv, inv.reshape(-1))
+
+
+def test_sweep_ok_equals_sweep() -> None:
+    """The planner's pruned sweep check gives the exact sweep's verdict: random transitions
+    between configurations over a step (some sink into it, some leave the map)."""
+    robot = _robot()
+    emap = load_map("step:angle=20", (0.0, 0.0), (1.5, 0.0))
+    inflated = inflate_map(emap, robot.geometry.wheel_radius)
+    planner = Planner(inflated, robot, PlannerConfig())
+    rng = np.random.default_rng(11)
+    n = 300
+    qa = np.zeros((n, 10))
+    qa[:, 0] = rng.uniform(-0.1, 1.6, n)
+    qa[:, 1] = rng.uniform(-0.1, 0.1, n)
+    qa[:, 2] = rng.uniform(0.03, 0.25, n)
+    qa[:, 4] = rng.uniform(-0.5, 0.5, n)
+    qa[:, 5] = rng.uniform(-0.2, 0.2, n)
+    qa[:, 6:] = rng.uniform(-1.0, 0.9, (n, 4))
+    qb = qa + rng.normal(0.0, 0.02, (n, 10))
+    qb[::3, 2] = qa[::3, 2] - 0.05
+    ok, _ = planner.checker.sweep(qa, qb)
+    assert np.array_equal(planner.checker.sweep_ok(qa, qb), ok)
+    assert ok.any() and not ok.all()
