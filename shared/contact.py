@@ -10,7 +10,7 @@ part already touches at the top of its range ("contact above the upper limit").
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -19,15 +19,28 @@ FloatArray = NDArray[np.float64]
 _BIG = 1.0e3  # metres: height used for unknown / outside cells (a blocking column)
 _EDGE = 1.0e-9  # metres: tolerance of boundary comparisons
 _ON_EDGE = 1.0e-7  # cells: a point this near a cell boundary lies on it
+BLOCK = 8  # cells: side of the blocks whose maxima let the contact kernels skip cells
 
 
 @dataclass(frozen=True)
 class Grid:
-    """An inflated map for sampling: ``d`` (rows, cols), rows = y, cols = x."""
+    """An inflated map for sampling: ``d`` (rows, cols), rows = y, cols = x. ``d`` must
+    not change while the grid is in use (its block maxima are computed once)."""
 
     d: FloatArray
     resolution: float
     origin: tuple[float, float]
+    _blocks: dict[int, FloatArray] = field(
+        default_factory=dict, init=False, repr=False, compare=False
+    )
+
+    def blocks(self, size: int = BLOCK) -> FloatArray:
+        """``block_max`` of ``d``, computed on first use for each block size."""
+        b = self._blocks.get(size)
+        if b is None:
+            b = block_max(self.d, size)
+            self._blocks[size] = b
+        return b
 
     def lookup(self, row: NDArray[np.intp], col: NDArray[np.intp]) -> FloatArray:
         """D at integer cells; +_BIG for unknown or outside cells. Any shape."""
@@ -49,6 +62,19 @@ class Grid:
         col = np.rint((x - self.origin[0]) / self.resolution)
         row = np.rint((y - self.origin[1]) / self.resolution)
         return (row >= 0) & (row < self.d.shape[0]) & (col >= 0) & (col < self.d.shape[1])
+
+
+def block_max(d: FloatArray, size: int) -> FloatArray:
+    """The highest D of each ``size`` x ``size`` block of cells, (ceil(rows / size),
+    ceil(cols / size)): block (i, j) holds the cells [i size, (i + 1) size) x [j size,
+    (j + 1) size). Unknown cells count as the blocking height _BIG, as do the cells past the
+    grid's edge in the last blocks (as every cell outside the grid does)."""
+    rows, cols = d.shape
+    br, bc = -(-rows // size), -(-cols // size)
+    pad = np.full((br * size, bc * size), _BIG)
+    pad[:rows, :cols] = np.where(np.isnan(d), _BIG, d)
+    out = pad.reshape(br, size, bc, size).max(axis=(1, 3))
+    return np.ascontiguousarray(out, dtype=np.float64)
 
 
 # --------------------------------------------------------------------------------------------
@@ -179,6 +205,22 @@ def segment_gaps(grid: Grid, a: FloatArray, b: FloatArray, eps: float) -> Segmen
     return SegmentGaps(min_gap, unknown, outside, touch_xy, np.stack([touch, touch], axis=1))
 
 
+def segments_clear(
+    grid: Grid, a: FloatArray, b: FloatArray, eps: float, tol: float, block: int = BLOCK
+) -> NDArray[np.bool_]:
+    """Whether each segment a -> b (N, 3) is clear of the terrain and the map's holes:
+    ``segment_gaps``'s min_gap >= -tol and no unknown or outside cell (N,). Segments that
+    are clear by a margin over the ``block`` x ``block`` block maxima are not traversed."""
+    from shared.contact_kernels import segments_clear_kernel
+
+    a, b = _points(a), _points(b)
+    ok = np.empty(a.shape[0], bool)
+    segments_clear_kernel(
+        *_grid_args(grid), grid.blocks(block), int(block), True, a, b, float(eps), float(tol), ok
+    )
+    return ok
+
+
 def _grid_args(grid: Grid) -> tuple[FloatArray, float, float, float]:
     """The kernels' first four arguments: the heights as a read-only C-contiguous float64
     view (a copy only when not already so: always the same array type, so each kernel is
@@ -290,9 +332,11 @@ def roll_first_contact(
     width: float,
     upper: FloatArray,
     eps: float,
+    block: int = BLOCK,
 ) -> FloatArray:
     """The roll of first contact (see ``roll_first_contact_numpy``, the vectorised
-    reference, for the definition); a compiled loop over each pivot's cells."""
+    reference, for the definition); a compiled loop over each pivot's cells that skips the
+    ``block`` x ``block`` blocks of cells that cannot change the result."""
     from shared.contact_kernels import roll_first_contact_kernel
 
     p = _points(p_ref)
@@ -303,6 +347,9 @@ def roll_first_contact(
     out = np.empty(n)
     roll_first_contact_kernel(
         *_grid_args(grid),
+        grid.blocks(block),
+        int(block),
+        True,
         p,
         u,
         v,
@@ -418,9 +465,11 @@ def tilted_first_contact(
     length: float,
     lower: FloatArray,
     upper: FloatArray,
+    block: int = BLOCK,
 ) -> FloatArray:
     """First contact angle in a tilted plane (see ``tilted_first_contact_numpy``, the
-    vectorised reference, for the definition); a compiled loop over each pivot's cells."""
+    vectorised reference, for the definition); a compiled loop over each pivot's cells that
+    skips the ``block`` x ``block`` blocks of cells that cannot change the result."""
     from shared.contact_kernels import tilted_first_contact_kernel
 
     p = _points(pivots)
@@ -428,6 +477,9 @@ def tilted_first_contact(
     out = np.empty(n)
     tilted_first_contact_kernel(
         *_grid_args(grid),
+        grid.blocks(block),
+        int(block),
+        True,
         p,
         _owned(e1, (n, 3)),
         _owned(e2, (n, 3)),
@@ -544,8 +596,9 @@ def tilted_first_contact_numpy(
 
 def warm_up() -> float:
     """Compile (or load from numba's cache) the kernels behind ``segment_gaps``,
-    ``tilted_first_contact`` and ``roll_first_contact`` on a tiny input; returns the seconds
-    it took. A service calls it before it says it is ready, so no query pays for it."""
+    ``tilted_first_contact``, ``roll_first_contact`` and the stability margins on a tiny
+    input; returns the seconds it took. A service calls it before it says it is ready, so
+    no query pays for it."""
     import time
 
     t0 = time.perf_counter()
@@ -553,6 +606,11 @@ def warm_up() -> float:
     p = np.array([[0.01, 0.01, 0.0]])
     x, z, y = np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 0.0, 1.0]]), np.array([[0.0, 1.0, 0.0]])
     segment_gaps(g, p, p + x, 0.005)
+    segments_clear(g, p, p + x, 0.005, 0.002)
     tilted_first_contact(g, p, x, z, 0.02, np.array([-1.0]), np.array([1.0]))
     roll_first_contact(g, p, x, y, 0.02, 0.02, np.array([1.0]), 0.01)
+    from shared.stability_kernels import group_max_kernel, margins_kernel
+
+    margins_kernel(np.zeros((1, 1, 2)), np.ones((1, 1), bool), np.zeros((1, 2)), np.empty(1))
+    group_max_kernel(np.zeros((1, 2)), np.zeros(1, np.intp), np.full((1, 2), -np.inf))
     return time.perf_counter() - t0

@@ -82,6 +82,140 @@ def _col_range(
     return max(lo, c0 - w), min(hi, c0 + w)
 
 
+@njit(cache=True, inline="always")
+def _segment_gap(
+    d: np.ndarray,
+    h: float,
+    ox: float,
+    oy: float,
+    ax: float,
+    ay: float,
+    az: float,
+    bx: float,
+    by: float,
+    bz: float,
+    eps: float,
+) -> tuple[float, bool, bool, float, float, float, float]:
+    """One segment a -> b of ``segment_gaps_kernel``: the minimum of z - D, whether it meets
+    an unknown or an outside cell, the first and last touching parameters (inf, -inf when
+    none) and the unit horizontal direction (dx, dy)."""
+    rows, cols = d.shape
+    hx, hy = bx - ax, by - ay
+    length = np.hypot(hx, hy)
+    flat = length < 1e-12
+    if flat:
+        dx, dy = 1.0, 0.0
+        slope = 0.0
+    else:
+        dx, dy = hx / length, hy / length
+        slope = (bz - az) / length
+    zmin_ab = min(az, bz)
+    cx0, sx, cmx = _first_crossing(ax, dx, ox, h)
+    cy0, sy, cmy = _first_crossing(ay, dy, oy, h)
+    kx, ky = 0, 0
+    tx = _crossing(cx0, sx, cmx, kx, ax, ox, h)
+    ty = _crossing(cy0, sy, cmy, ky, ay, oy, h)
+    gap = np.inf
+    unk = False
+    out = False
+    t_first = np.inf
+    t_last = -np.inf
+    prev = 0.0
+    first = True
+    while True:
+        if tx <= ty:
+            v = tx
+            kx += 1
+            tx = _crossing(cx0, sx, cmx, kx, ax, ox, h)
+        else:
+            v = ty
+            ky += 1
+            ty = _crossing(cy0, sy, cmy, ky, ay, oy, h)
+        if v < 0.0:
+            v = 0.0
+        last = v >= length
+        if last:
+            v = length
+        t_in, t_out = prev, v
+        prev = v
+        if t_out > t_in + 1e-12 or (first and flat):
+            mid = 0.5 * (t_in + t_out)
+            col = int(np.rint((ax + mid * dx - ox) / h))
+            row = int(np.rint((ay + mid * dy - oy) / h))
+            if row < 0 or row >= rows or col < 0 or col >= cols:
+                out = True
+            else:
+                dv = d[row, col]
+                if math.isnan(dv):
+                    unk = True
+                else:
+                    if flat:
+                        z_in = zmin_ab
+                        z_out = zmin_ab
+                    else:
+                        z_in = az + slope * t_in
+                        z_out = az + slope * t_out
+                    g = min(z_in, z_out) - dv
+                    if g < gap:
+                        gap = g
+                    thr = dv + eps
+                    ok_in = z_in <= thr
+                    ok_out = z_out <= thr
+                    if ok_in:
+                        t_first = min(t_first, t_in)
+                        t_last = max(t_last, t_in)
+                    if ok_out:
+                        t_first = min(t_first, t_out)
+                        t_last = max(t_last, t_out)
+                    if ok_in != ok_out:
+                        dz = z_out - z_in
+                        if abs(dz) < 1e-15:
+                            dz = 1.0
+                        f = (thr - z_in) / dz
+                        f = min(max(f, 0.0), 1.0)
+                        t_c = t_in + f * (t_out - t_in)
+                        t_first = min(t_first, t_c)
+                        t_last = max(t_last, t_c)
+        first = False
+        if last:
+            break
+    # the end points against every cell whose closed square holds them
+    for e in range(2):
+        if e == 0:
+            ex, ey, ez, et = ax, ay, az, 0.0
+        else:
+            ex, ey, ez, et = bx, by, bz, length
+        vr = (ey - oy) / h
+        vc = (ex - ox) / h
+        r_lo = int(np.rint(vr - _ON_EDGE))
+        r_hi = int(np.rint(vr + _ON_EDGE))
+        c_lo = int(np.rint(vc - _ON_EDGE))
+        c_hi = int(np.rint(vc + _ON_EDGE))
+        best = -np.inf
+        e_unk = False
+        e_out = False
+        for rr in (r_lo, r_hi):
+            for cc in (c_lo, c_hi):
+                if rr < 0 or rr >= rows or cc < 0 or cc >= cols:
+                    e_out = True
+                else:
+                    dv = d[rr, cc]
+                    if math.isnan(dv):
+                        e_unk = True
+                    elif dv > best:
+                        best = dv
+        unk = unk or e_unk
+        out = out or e_out
+        if not e_unk and not e_out:
+            g = ez - best
+            if g < gap:
+                gap = g
+            if ez <= best + eps:
+                t_first = min(t_first, et)
+                t_last = max(t_last, et)
+    return gap, unk, out, t_first, t_last, dx, dy
+
+
 @njit(cache=True, nogil=True)
 def segment_gaps_kernel(
     d: np.ndarray,
@@ -99,124 +233,12 @@ def segment_gaps_kernel(
 ) -> None:
     """``shared.contact.segment_gaps`` for segments a -> b (N, 3); writes the outputs
     min_gap (N,), unknown (N,), outside (N,), touch_xy (N, 2, 2) and touch (N,)."""
-    rows, cols = d.shape
     n = a.shape[0]
     for i in range(n):
         ax, ay, az = a[i, 0], a[i, 1], a[i, 2]
-        bx, by, bz = b[i, 0], b[i, 1], b[i, 2]
-        hx, hy = bx - ax, by - ay
-        length = np.hypot(hx, hy)
-        flat = length < 1e-12
-        if flat:
-            dx, dy = 1.0, 0.0
-            slope = 0.0
-        else:
-            dx, dy = hx / length, hy / length
-            slope = (bz - az) / length
-        zmin_ab = min(az, bz)
-        cx0, sx, cmx = _first_crossing(ax, dx, ox, h)
-        cy0, sy, cmy = _first_crossing(ay, dy, oy, h)
-        kx, ky = 0, 0
-        tx = _crossing(cx0, sx, cmx, kx, ax, ox, h)
-        ty = _crossing(cy0, sy, cmy, ky, ay, oy, h)
-        gap = np.inf
-        unk = False
-        out = False
-        t_first = np.inf
-        t_last = -np.inf
-        prev = 0.0
-        first = True
-        while True:
-            if tx <= ty:
-                v = tx
-                kx += 1
-                tx = _crossing(cx0, sx, cmx, kx, ax, ox, h)
-            else:
-                v = ty
-                ky += 1
-                ty = _crossing(cy0, sy, cmy, ky, ay, oy, h)
-            if v < 0.0:
-                v = 0.0
-            last = v >= length
-            if last:
-                v = length
-            t_in, t_out = prev, v
-            prev = v
-            if t_out > t_in + 1e-12 or (first and flat):
-                mid = 0.5 * (t_in + t_out)
-                col = int(np.rint((ax + mid * dx - ox) / h))
-                row = int(np.rint((ay + mid * dy - oy) / h))
-                if row < 0 or row >= rows or col < 0 or col >= cols:
-                    out = True
-                else:
-                    dv = d[row, col]
-                    if math.isnan(dv):
-                        unk = True
-                    else:
-                        if flat:
-                            z_in = zmin_ab
-                            z_out = zmin_ab
-                        else:
-                            z_in = az + slope * t_in
-                            z_out = az + slope * t_out
-                        g = min(z_in, z_out) - dv
-                        if g < gap:
-                            gap = g
-                        thr = dv + eps
-                        ok_in = z_in <= thr
-                        ok_out = z_out <= thr
-                        if ok_in:
-                            t_first = min(t_first, t_in)
-                            t_last = max(t_last, t_in)
-                        if ok_out:
-                            t_first = min(t_first, t_out)
-                            t_last = max(t_last, t_out)
-                        if ok_in != ok_out:
-                            dz = z_out - z_in
-                            if abs(dz) < 1e-15:
-                                dz = 1.0
-                            f = (thr - z_in) / dz
-                            f = min(max(f, 0.0), 1.0)
-                            t_c = t_in + f * (t_out - t_in)
-                            t_first = min(t_first, t_c)
-                            t_last = max(t_last, t_c)
-            first = False
-            if last:
-                break
-        # the end points against every cell whose closed square holds them
-        for e in range(2):
-            if e == 0:
-                ex, ey, ez, et = ax, ay, az, 0.0
-            else:
-                ex, ey, ez, et = bx, by, bz, length
-            vr = (ey - oy) / h
-            vc = (ex - ox) / h
-            r_lo = int(np.rint(vr - _ON_EDGE))
-            r_hi = int(np.rint(vr + _ON_EDGE))
-            c_lo = int(np.rint(vc - _ON_EDGE))
-            c_hi = int(np.rint(vc + _ON_EDGE))
-            best = -np.inf
-            e_unk = False
-            e_out = False
-            for rr in (r_lo, r_hi):
-                for cc in (c_lo, c_hi):
-                    if rr < 0 or rr >= rows or cc < 0 or cc >= cols:
-                        e_out = True
-                    else:
-                        dv = d[rr, cc]
-                        if math.isnan(dv):
-                            e_unk = True
-                        elif dv > best:
-                            best = dv
-            unk = unk or e_unk
-            out = out or e_out
-            if not e_unk and not e_out:
-                g = ez - best
-                if g < gap:
-                    gap = g
-                if ez <= best + eps:
-                    t_first = min(t_first, et)
-                    t_last = max(t_last, et)
+        gap, unk, out, t_first, t_last, dx, dy = _segment_gap(
+            d, h, ox, oy, ax, ay, az, b[i, 0], b[i, 1], b[i, 2], eps
+        )
         min_gap[i] = gap
         unknown[i] = unk
         outside[i] = out
@@ -234,12 +256,172 @@ def segment_gaps_kernel(
             touch_xy[i, 1, 1] = ay
 
 
+@njit(cache=True, nogil=True)
+def segments_clear_kernel(
+    d: np.ndarray,
+    h: float,
+    ox: float,
+    oy: float,
+    bmax: np.ndarray,
+    bs: int,
+    prune: bool,
+    a: np.ndarray,
+    b: np.ndarray,
+    eps: float,
+    tol: float,
+    ok: np.ndarray,
+) -> None:
+    """Whether each segment a -> b (N, 3) is clear: ``segment_gaps``'s min_gap >= -tol and
+    neither an unknown nor an outside cell; writes ok (N,).
+
+    ``bmax`` holds the highest D of each bs x bs block (``shared.contact.block_max``;
+    unknown and past-the-edge cells count as the blocking height). The segment as a whole, or
+    else each piece of it of at most one block's length, is clear for certain when its lowest
+    end is at least tol + 1e-9 above the highest block under its cells (one cell to spare on
+    each side), all inside the grid. Only segments not shown clear so are evaluated exactly
+    (as ``segment_gaps_kernel``), so ``ok`` is the same either way; ``prune`` False
+    evaluates every segment (the tests' reference)."""
+    rows, cols = d.shape
+    brows, bcols = bmax.shape
+    n = a.shape[0]
+    for i in range(n):
+        ax, ay, az = a[i, 0], a[i, 1], a[i, 2]
+        bx, by, bz = b[i, 0], b[i, 1], b[i, 2]
+        sure = False
+        if prune:
+            length = np.hypot(bx - ax, by - ay)
+            # the whole segment as one piece first, then pieces of one block's length
+            for pieces in (1, max(1, int(np.ceil(length / (bs * h))))):
+                sure = True
+                for j in range(pieces):
+                    t0 = j / pieces
+                    t1 = (j + 1) / pieces
+                    x0, x1 = ax + t0 * (bx - ax), ax + t1 * (bx - ax)
+                    y0, y1 = ay + t0 * (by - ay), ay + t1 * (by - ay)
+                    z_lo = min(az + t0 * (bz - az), az + t1 * (bz - az))
+                    c_lo = int(np.floor((min(x0, x1) - ox) / h)) - 1
+                    c_hi = int(np.ceil((max(x0, x1) - ox) / h)) + 1
+                    r_lo = int(np.floor((min(y0, y1) - oy) / h)) - 1
+                    r_hi = int(np.ceil((max(y0, y1) - oy) / h)) + 1
+                    if c_lo < 0 or r_lo < 0 or c_hi >= cols or r_hi >= rows:
+                        sure = False
+                        break
+                    top = -np.inf
+                    for br in range(r_lo // bs, min(r_hi // bs, brows - 1) + 1):
+                        for bc in range(c_lo // bs, min(c_hi // bs, bcols - 1) + 1):
+                            top = max(top, bmax[br, bc])
+                    if not z_lo - top >= -tol + 1e-9:
+                        sure = False
+                        break
+                if sure or pieces == 1 and length <= bs * h:
+                    break
+        if sure:
+            ok[i] = True
+            continue
+        gap, unk, out, _, _, _, _ = _segment_gap(d, h, ox, oy, ax, ay, az, bx, by, bz, eps)
+        ok[i] = not (gap < -tol or unk or out)
+
+
+@njit(cache=True, inline="always")
+def _tilted_cell(
+    cx: float,
+    cy: float,
+    hx: float,
+    hy: float,
+    dd: float,
+    ll: float,
+    centre: float,
+    a_0: np.ndarray,
+    a_1: np.ndarray,
+    bb: np.ndarray,
+    px: np.ndarray,
+    py: np.ndarray,
+    cand: np.ndarray,
+    rel: np.ndarray,
+) -> tuple[bool, float, float, bool]:
+    """The column over the rectangle centred at (cx, cy) (relative to the pivot), of half
+    sides hx, hy and top dd, cut by the plane whose half-plane normals are a_0, a_1, within
+    the disc of squared radius ll: whether any vertex is in it, and the vertices' largest and
+    smallest angle relative to ``centre`` (made continuous when they straddle the back),
+    and whether they did straddle. bb, px, py, cand, rel are scratch."""
+    tol = 1e-9
+    bb[0] = hx - cx
+    bb[1] = cx + hx
+    bb[2] = hy - cy
+    bb[3] = cy + hy
+    bb[4] = dd
+    m = 0
+    for ii in range(5):
+        for jj in range(ii + 1, 5):
+            det = a_0[ii] * a_1[jj] - a_1[ii] * a_0[jj]
+            if abs(det) > 1e-12:
+                vx = (bb[ii] * a_1[jj] - bb[jj] * a_1[ii]) / det
+                vy = (a_0[ii] * bb[jj] - a_0[jj] * bb[ii]) / det
+                px[m] = vx
+                py[m] = vy
+                cand[m] = vx * vx + vy * vy <= ll * (1 + 1e-12)
+            else:
+                px[m] = 0.0
+                py[m] = 0.0
+                cand[m] = False
+            m += 1
+    for ii in range(5):
+        an = np.hypot(a_0[ii], a_1[ii])
+        if an > 1e-12:
+            d0 = bb[ii] / an
+            x0 = a_0[ii] / an * d0
+            y0 = a_1[ii] / an * d0
+            rr = ll - d0 * d0
+            sq = np.sqrt(max(rr, 0.0))
+            tx, ty = -a_1[ii] / an, a_0[ii] / an
+            px[10 + ii] = x0 + sq * tx
+            py[10 + ii] = y0 + sq * ty
+            px[15 + ii] = x0 - sq * tx
+            py[15 + ii] = y0 - sq * ty
+            cand[10 + ii] = rr >= 0
+            cand[15 + ii] = rr >= 0
+        else:
+            cand[10 + ii] = False
+            cand[15 + ii] = False
+    any_c = False
+    rmax = -np.inf
+    rmin = np.inf
+    for q in range(20):
+        if not cand[q]:
+            continue
+        for jj in range(5):
+            if a_0[jj] * px[q] + a_1[jj] * py[q] > bb[jj] + tol * (1 + abs(bb[jj])):
+                cand[q] = False
+                break
+        if not cand[q]:
+            continue
+        x = np.arctan2(py[q], px[q]) - centre
+        r = np.arctan2(np.sin(x), np.cos(x))
+        rel[q] = r
+        any_c = True
+        rmax = max(rmax, r)
+        rmin = min(rmin, r)
+    straddle = any_c and rmax > 0.5 * np.pi and rmin < -0.5 * np.pi
+    if straddle:
+        rmax = -np.inf
+        rmin = np.inf
+        for q in range(20):
+            if cand[q]:
+                r = rel[q] + 2 * np.pi if rel[q] < 0 else rel[q]
+                rmax = max(rmax, r)
+                rmin = min(rmin, r)
+    return any_c, rmax, rmin, straddle
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def tilted_first_contact_kernel(
     d: np.ndarray,
     h: float,
     ox: float,
     oy: float,
+    bmax: np.ndarray,
+    bs: int,
+    prune: bool,
     p: np.ndarray,
     e1: np.ndarray,
     e2: np.ndarray,
@@ -249,7 +431,16 @@ def tilted_first_contact_kernel(
     out: np.ndarray,
 ) -> None:
     """``shared.contact.tilted_first_contact`` for pivots p (N, 3) with plane axes e1, e2
-    (N, 3) and angle ranges lower, upper (N,); writes out (N,)."""
+    (N, 3) and angle ranges lower, upper (N,); writes out (N,).
+
+    ``bmax`` holds the highest D of each bs x bs block of cells (``shared.contact.block_max``).
+    The result is the maximum over the kept cells' contributions, so cells may be visited in
+    any order: block by block, the blocks first whose column (the block's rectangle up to its
+    highest D, grown by 1e-6 m, in a disc grown by 1e-6) has the largest vertex angle, which
+    bounds the angle of every cell in it; stopping when no block left can raise the maximum
+    nor reach ``upper``. Blocks near the pivot, or whose vertices span nearly a half turn or
+    come near the back of the range, are never skipped. ``prune`` False visits every cell (the
+    tests' reference for the pruning)."""
     n = p.shape[0]
     w = int(np.ceil((length + h) / h)) + 1
     dcx = np.empty(4)
@@ -268,9 +459,17 @@ def tilted_first_contact_kernel(
     cand = np.empty(20, np.bool_)
     rel = np.empty(20)
     half = 0.5 * h
-    tol = 1e-9
     ll = length * length
+    grow = 1e-6
+    ll_block = (length + grow) * (length + grow)
     reach = np.empty(4)
+    brows, bcols = bmax.shape
+    nb_max = (2 * w // bs + 2) ** 2
+    b_bound = np.empty(nb_max)
+    b_row = np.empty(nb_max, np.intp)
+    b_col = np.empty(nb_max, np.intp)
+    row_lo = np.empty(2 * w + 1, np.intp)
+    row_hi = np.empty(2 * w + 1, np.intp)
     for i in range(n):
         pxi, pyi, pzi = p[i, 0], p[i, 1], p[i, 2]
         a1x, a1y, a1z = e1[i, 0], e1[i, 1], e1[i, 2]
@@ -284,105 +483,150 @@ def tilted_first_contact_kernel(
         centre = 0.5 * (lower[i] + upper[i])
         lo_r = lower[i] - centre
         hi_r = upper[i] - centre
-        best = -np.inf
         # half-plane normals do not depend on the cell
         a_0[0], a_1[0] = -a1x, -a2x
         a_0[1], a_1[1] = a1x, a2x
         a_0[2], a_1[2] = -a1y, -a2y
         a_0[3], a_1[3] = a1y, a2y
         a_0[4], a_1[4] = a1z, a2z
+        # the prefilter's octagon, per row: only columns it may keep are visited
         for dr in range(-w, w + 1):
-            row = r0 + dr
-            cy = oy + row * h - pyi
-            # the prefilter's octagon, per row: only columns it may keep are visited
+            cy = oy + (r0 + dr) * h - pyi
             xlo, xhi = -np.inf, np.inf
             for k in range(4):
                 xlo, xhi = _restrict(xlo, xhi, dcx[k], cy * dcy[k], -reach[k], reach[k])
-            col_lo, col_hi = _col_range(xlo, xhi, pxi, ox, h, c0, w)
-            for col in range(col_lo, col_hi + 1):
-                dc = col - c0
-                if abs(dr) <= 1 and abs(dc) <= 1:
-                    continue
-                cx = ox + col * h - pxi
-                keep = True
-                for k in range(4):
-                    if abs(cx * dcx[k] + cy * dcy[k]) > reach[k]:
-                        keep = False
-                        break
-                if not keep:
-                    continue
-                dd = _lookup(d, row, col) - pzi
-                bb[0] = half - cx
-                bb[1] = cx + half
-                bb[2] = half - cy
-                bb[3] = cy + half
-                bb[4] = dd
-                m = 0
-                for ii in range(5):
-                    for jj in range(ii + 1, 5):
-                        det = a_0[ii] * a_1[jj] - a_1[ii] * a_0[jj]
-                        if abs(det) > 1e-12:
-                            vx = (bb[ii] * a_1[jj] - bb[jj] * a_1[ii]) / det
-                            vy = (a_0[ii] * bb[jj] - a_0[jj] * bb[ii]) / det
-                            px[m] = vx
-                            py[m] = vy
-                            cand[m] = vx * vx + vy * vy <= ll * (1 + 1e-12)
-                        else:
-                            px[m] = 0.0
-                            py[m] = 0.0
-                            cand[m] = False
-                        m += 1
-                for ii in range(5):
-                    an = np.hypot(a_0[ii], a_1[ii])
-                    if an > 1e-12:
-                        d0 = bb[ii] / an
-                        x0 = a_0[ii] / an * d0
-                        y0 = a_1[ii] / an * d0
-                        rr = ll - d0 * d0
-                        sq = np.sqrt(max(rr, 0.0))
-                        tx, ty = -a_1[ii] / an, a_0[ii] / an
-                        px[10 + ii] = x0 + sq * tx
-                        py[10 + ii] = y0 + sq * ty
-                        px[15 + ii] = x0 - sq * tx
-                        py[15 + ii] = y0 - sq * ty
-                        cand[10 + ii] = rr >= 0
-                        cand[15 + ii] = rr >= 0
-                    else:
-                        cand[10 + ii] = False
-                        cand[15 + ii] = False
-                any_c = False
-                rmax = -np.inf
-                rmin = np.inf
-                for q in range(20):
-                    if not cand[q]:
+            lo, hi = _col_range(xlo, xhi, pxi, ox, h, c0, w)
+            row_lo[dr + w] = lo
+            row_hi[dr + w] = hi
+        # the blocks meeting those cells, each with a bound on its cells' angles
+        nb = 0
+        for br in range((r0 - w) // bs, (r0 + w) // bs + 1):
+            ra = max(br * bs, r0 - w)
+            rb = min(br * bs + bs - 1, r0 + w)
+            cmin, cmax = c0 + w + 1, c0 - w - 1
+            for row in range(ra, rb + 1):
+                if row_lo[row - r0 + w] <= row_hi[row - r0 + w]:
+                    cmin = min(cmin, row_lo[row - r0 + w])
+                    cmax = max(cmax, row_hi[row - r0 + w])
+            if cmin > cmax:
+                continue
+            for bc in range(cmin // bs, cmax // bs + 1):
+                ca = max(bc * bs, cmin)
+                cb = min(bc * bs + bs - 1, cmax)
+                top = bmax[br, bc] if 0 <= br < brows and 0 <= bc < bcols else _BIG
+                bound = np.inf
+                near = (
+                    abs(br * bs + 0.5 * (bs - 1) - r0) <= 0.5 * bs + 2
+                    and abs(bc * bs + 0.5 * (bs - 1) - c0) <= 0.5 * bs + 2
+                )
+                if prune and not near:
+                    x0 = ox + ca * h - pxi - half
+                    x1 = ox + cb * h - pxi + half
+                    y0 = oy + ra * h - pyi - half
+                    y1 = oy + rb * h - pyi + half
+                    any_c, rmax, rmin, straddle = _tilted_cell(
+                        0.5 * (x0 + x1),
+                        0.5 * (y0 + y1),
+                        0.5 * (x1 - x0) + grow,
+                        0.5 * (y1 - y0) + grow,
+                        top - pzi + grow,
+                        ll_block,
+                        centre,
+                        a_0,
+                        a_1,
+                        bb,
+                        px,
+                        py,
+                        cand,
+                        rel,
+                    )
+                    if not any_c:
+                        continue  # no cell of the block has a vertex in the disc
+                    # a convex set missing the pivot spans less than a half turn, from one
+                    # vertex to another: when the vertices span less (and keep off the back),
+                    # that is the set's span, and its cells' angles lie in it
+                    if (
+                        not straddle
+                        and rmax - rmin < np.pi - 1e-3
+                        and rmin > -np.pi + 1e-3
+                        and rmax < np.pi - 1e-3
+                    ):
+                        bound = rmax + 1e-7
+                b_bound[nb] = bound
+                b_row[nb] = br
+                b_col[nb] = bc
+                nb += 1
+        order = np.argsort(-b_bound[:nb])
+        best = -np.inf
+        for t in range(nb):
+            j = order[t]
+            if best == np.inf:
+                break
+            bound = b_bound[j]
+            if bound < hi_r and (bound < lo_r or bound + centre <= best):
+                break  # neither this block nor any later one can change the maximum
+            br, bc = b_row[j], b_col[j]
+            ra = max(br * bs, r0 - w)
+            rb = min(br * bs + bs - 1, r0 + w)
+            for row in range(ra, rb + 1):
+                dr = row - r0
+                cy = oy + row * h - pyi
+                col_lo = max(row_lo[dr + w], bc * bs)
+                col_hi = min(row_hi[dr + w], bc * bs + bs - 1)
+                for col in range(col_lo, col_hi + 1):
+                    dc = col - c0
+                    if abs(dr) <= 1 and abs(dc) <= 1:
                         continue
-                    for jj in range(5):
-                        if a_0[jj] * px[q] + a_1[jj] * py[q] > bb[jj] + tol * (1 + abs(bb[jj])):
-                            cand[q] = False
+                    cx = ox + col * h - pxi
+                    keep = True
+                    for k in range(4):
+                        if abs(cx * dcx[k] + cy * dcy[k]) > reach[k]:
+                            keep = False
                             break
-                    if not cand[q]:
+                    if not keep:
                         continue
-                    x = np.arctan2(py[q], px[q]) - centre
-                    r = np.arctan2(np.sin(x), np.cos(x))
-                    rel[q] = r
-                    any_c = True
-                    rmax = max(rmax, r)
-                    rmin = min(rmin, r)
-                if not any_c:
-                    continue
-                if rmax > 0.5 * np.pi and rmin < -0.5 * np.pi:
-                    rmax = -np.inf
-                    rmin = np.inf
-                    for q in range(20):
-                        if cand[q]:
-                            r = rel[q] + 2 * np.pi if rel[q] < 0 else rel[q]
-                            rmax = max(rmax, r)
-                            rmin = min(rmin, r)
-                if rmax >= hi_r and rmin <= hi_r:
-                    best = np.inf
-                elif rmax < hi_r and rmax >= lo_r:
-                    best = max(best, rmax + centre)
+                    dd = _lookup(d, row, col) - pzi
+                    any_c, rmax, rmin, _ = _tilted_cell(
+                        cx, cy, half, half, dd, ll, centre, a_0, a_1, bb, px, py, cand, rel
+                    )
+                    if not any_c:
+                        continue
+                    if rmax >= hi_r and rmin <= hi_r:
+                        best = np.inf
+                    elif rmax < hi_r and rmax >= lo_r:
+                        best = max(best, rmax + centre)
         out[i] = best
+
+
+@njit(cache=True, inline="always")
+def _roll_row_cols(
+    yc: float,
+    uhx: float,
+    uhy: float,
+    vx: float,
+    vy: float,
+    slack: float,
+    base_length: float,
+    width: float,
+    eps: float,
+    pxi: float,
+    ox: float,
+    h: float,
+    c0: int,
+    w: int,
+) -> tuple[int, int]:
+    """The columns of one row the rolled rectangle's horizontal sweep may keep."""
+    xlo, xhi = _restrict(-np.inf, np.inf, uhx, yc * uhy, -slack, base_length + slack)
+    xlo, xhi = _restrict(xlo, xhi, vx, yc * vy, eps - h, width + h)
+    return _col_range(xlo, xhi, pxi, ox, h, c0, w)
+
+
+@njit(cache=True, inline="always")
+def _atan2_bound(y_hi: float, x_lo: float, x_hi: float) -> float:
+    """An upper bound of atan2(y, x) over y <= y_hi and 0 < x_lo <= x <= x_hi."""
+    if y_hi >= 0.0:
+        return np.arctan2(y_hi, x_lo) + 1e-9
+    return np.arctan2(y_hi, x_hi) + 1e-9
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -391,6 +635,9 @@ def roll_first_contact_kernel(
     h: float,
     ox: float,
     oy: float,
+    bmax: np.ndarray,
+    bs: int,
+    prune: bool,
     p: np.ndarray,
     u: np.ndarray,
     v: np.ndarray,
@@ -401,13 +648,30 @@ def roll_first_contact_kernel(
     out: np.ndarray,
 ) -> None:
     """``shared.contact.roll_first_contact`` for reference S2s p (N, 3), axes u (N, 3),
-    across vectors v (N, 3) and upper limits (N,); writes out (N,)."""
+    across vectors v (N, 3) and upper limits (N,); writes out (N,).
+
+    ``bmax`` (ceil(rows / bs), ceil(cols / bs)) holds the highest D of each bs x bs block of
+    cells (``shared.contact.block_max``). The result is the maximum over every kept cell's
+    sub-samples, so the cells may be visited in any order: block by block, the blocks with
+    the highest bound on their elevation first, stopping when no block left can raise the
+    maximum (nor reach ``upper``, where a contact blocks). The bound holds for every
+    sub-sample of the block, with a margin far above rounding: the same cells decide.
+    ``prune`` False visits every cell (the tests' reference for the pruning).
+    """
     n = p.shape[0]
     radius = 0.5 * np.hypot(base_length, width) + h
     w = int(np.ceil(radius / h)) + 1
     inset = 0.5 * h * (1.0 - 1e-6)
+    half = 0.5 * h
     sub_x = np.array([0.0, inset, inset, -inset, -inset])
     sub_y = np.array([0.0, inset, -inset, inset, -inset])
+    brows, bcols = bmax.shape
+    nb_max = (2 * w // bs + 2) ** 2
+    b_bound = np.empty(nb_max)
+    b_row = np.empty(nb_max, np.intp)
+    b_col = np.empty(nb_max, np.intp)
+    row_lo = np.empty(2 * w + 1, np.intp)
+    row_hi = np.empty(2 * w + 1, np.intp)
     for i in range(n):
         ux, uy, uz = u[i, 0], u[i, 1], u[i, 2]
         vx, vy, vz = v[i, 0], v[i, 1], v[i, 2]
@@ -426,55 +690,107 @@ def roll_first_contact_kernel(
         slack = width * abs(uz) + h
         up = upper[i]
         flat = abs(uz) < 1e-12
-        best = -np.inf
-        found = False
+        # the columns each row may keep (as the plain row by row scan visits them)
         for dr in range(-w, w + 1):
-            row = r0 + dr
-            yc = oy + row * h - pyi
-            # the rectangle's horizontal sweep, per row: only columns it may keep are visited
-            xlo, xhi = _restrict(-np.inf, np.inf, uhx, yc * uhy, -slack, base_length + slack)
-            xlo, xhi = _restrict(xlo, xhi, vx, yc * vy, eps - h, width + h)
-            col_lo, col_hi = _col_range(xlo, xhi, pxi, ox, h, c0, w)
-            for col in range(col_lo, col_hi + 1):
-                xc = ox + col * h - pxi
-                along = xc * uhx + yc * uhy
-                across = xc * vx + yc * vy
-                if not (
-                    along >= -slack
-                    and along <= base_length + slack
-                    and across >= eps - h
-                    and across <= width + h
-                ):
-                    continue
-                found = True
-                dz = _lookup(d, row, col) - pzi
-                for s in range(5):
-                    lx = xc + sub_x[s]
-                    ly = yc + sub_y[s]
-                    vt = lx * vx + ly * vy
-                    a0 = lx * ux + ly * uy
-                    n0 = lx * nx + ly * ny
-                    m = np.sqrt(max(width * width - vt * vt, 0.0))
-                    z_hi = min(dz, (m - n0) / nz)
-                    z_lo = (-m - n0) / nz
-                    if flat:
-                        a_ok = a0 >= 0 and a0 <= base_length
-                        za_lo = -np.inf if a_ok else np.inf
-                        za_hi = np.inf if a_ok else -np.inf
-                    else:
-                        za1 = (0.0 - a0) / uz
-                        za2 = (base_length - a0) / uz
-                        za_lo = min(za1, za2)
-                        za_hi = max(za1, za2)
-                    top = min(z_hi, za_hi)
-                    bottom = max(z_lo, za_lo)
-                    if not (vt > eps + _EDGE and vt <= width + _EDGE and top >= bottom):
+            yc = oy + (r0 + dr) * h - pyi
+            lo, hi = _roll_row_cols(
+                yc, uhx, uhy, vx, vy, slack, base_length, width, eps, pxi, ox, h, c0, w
+            )
+            row_lo[dr + w] = lo
+            row_hi[dr + w] = hi
+        # the blocks meeting those cells, each with a bound on its sub-samples' elevation
+        nb = 0
+        br_lo = (r0 - w) // bs
+        br_hi = (r0 + w) // bs
+        for br in range(br_lo, br_hi + 1):
+            ra = max(br * bs, r0 - w)
+            rb = min(br * bs + bs - 1, r0 + w)
+            cmin, cmax = c0 + w + 1, c0 - w - 1
+            for row in range(ra, rb + 1):
+                if row_lo[row - r0 + w] <= row_hi[row - r0 + w]:
+                    cmin = min(cmin, row_lo[row - r0 + w])
+                    cmax = max(cmax, row_hi[row - r0 + w])
+            if cmin > cmax:
+                continue
+            for bc in range(cmin // bs, cmax // bs + 1):
+                ca = max(bc * bs, cmin)
+                cb = min(bc * bs + bs - 1, cmax)
+                top = bmax[br, bc] if 0 <= br < brows and 0 <= bc < bcols else _BIG
+                bound = np.inf
+                if prune and nz > 1e-9 and eps > 0.0:
+                    # the block's sub-samples lie in this box (relative to P)
+                    x0 = ox + ca * h - pxi - half
+                    x1 = ox + cb * h - pxi + half
+                    y0 = oy + ra * h - pyi - half
+                    y1 = oy + rb * h - pyi + half
+                    n_hi = max(x0 * nx, x1 * nx) + max(y0 * ny, y1 * ny)
+                    v_lo = min(x0 * vx, x1 * vx) + min(y0 * vy, y1 * vy) - 1e-9
+                    v_hi = max(x0 * vx, x1 * vx) + max(y0 * vy, y1 * vy) + 1e-9
+                    x_lo = max(v_lo, eps)
+                    x_hi = min(v_hi, width + 1e-8)
+                    if x_hi < x_lo or v_hi < eps:
+                        continue  # no sub-sample of the block is across the axis enough
+                    # e_hi = atan2(n0 + top nz, vt) with top <= D - pz
+                    y_hi = n_hi + (top - pzi) * nz + 1e-9
+                    bound = _atan2_bound(y_hi, x_lo, x_hi)
+                b_bound[nb] = bound
+                b_row[nb] = br
+                b_col[nb] = bc
+                nb += 1
+        order = np.argsort(-b_bound[:nb])
+        best = -np.inf
+        for t in range(nb):
+            j = order[t]
+            if best == np.inf:
+                break
+            if b_bound[j] < up and b_bound[j] <= best:
+                break  # neither this block nor any later one can change the maximum
+            br, bc = b_row[j], b_col[j]
+            ra = max(br * bs, r0 - w)
+            rb = min(br * bs + bs - 1, r0 + w)
+            for row in range(ra, rb + 1):
+                yc = oy + row * h - pyi
+                col_lo = max(row_lo[row - r0 + w], bc * bs)
+                col_hi = min(row_hi[row - r0 + w], bc * bs + bs - 1)
+                for col in range(col_lo, col_hi + 1):
+                    xc = ox + col * h - pxi
+                    along = xc * uhx + yc * uhy
+                    across = xc * vx + yc * vy
+                    if not (
+                        along >= -slack
+                        and along <= base_length + slack
+                        and across >= eps - h
+                        and across <= width + h
+                    ):
                         continue
-                    e_hi = np.arctan2(n0 + top * nz, vt)
-                    if e_hi >= up:
-                        e_lo = np.arctan2(n0 + bottom * nz, vt)
-                        if e_lo <= up:
-                            best = np.inf
-                    else:
-                        best = max(best, e_hi)
-        out[i] = best if found else -np.inf
+                    dz = _lookup(d, row, col) - pzi
+                    for s in range(5):
+                        lx = xc + sub_x[s]
+                        ly = yc + sub_y[s]
+                        vt = lx * vx + ly * vy
+                        a0 = lx * ux + ly * uy
+                        n0 = lx * nx + ly * ny
+                        m = np.sqrt(max(width * width - vt * vt, 0.0))
+                        z_hi = min(dz, (m - n0) / nz)
+                        z_lo = (-m - n0) / nz
+                        if flat:
+                            a_ok = a0 >= 0 and a0 <= base_length
+                            za_lo = -np.inf if a_ok else np.inf
+                            za_hi = np.inf if a_ok else -np.inf
+                        else:
+                            za1 = (0.0 - a0) / uz
+                            za2 = (base_length - a0) / uz
+                            za_lo = min(za1, za2)
+                            za_hi = max(za1, za2)
+                        top = min(z_hi, za_hi)
+                        bottom = max(z_lo, za_lo)
+                        if not (vt > eps + _EDGE and vt <= width + _EDGE and top >= bottom):
+                            continue
+                        e_hi = np.arctan2(n0 + top * nz, vt)
+                        if e_hi >= up:
+                            e_lo = np.arctan2(n0 + bottom * nz, vt)
+                            if e_lo <= up:
+                                best = np.inf
+                        else:
+                            best = max(best, e_hi)
+        out[i] = best

@@ -12,12 +12,21 @@ import pytest
 
 from shared.contact import (
     Grid,
+    _grid_args,
+    _points,
+    block_max,
     roll_first_contact,
     roll_first_contact_numpy,
     segment_gaps,
     segment_gaps_numpy,
+    segments_clear,
     tilted_first_contact,
     tilted_first_contact_numpy,
+)
+from shared.contact_kernels import (
+    roll_first_contact_kernel,
+    segments_clear_kernel,
+    tilted_first_contact_kernel,
 )
 from shared.kinematics import rotation
 
@@ -104,3 +113,212 @@ def test_roll_kernel_equals_numpy(seed: int) -> None:
     ref = roll_first_contact_numpy(g, p, u, v, 0.145, 0.12, up, 2 * h)
     got = roll_first_contact(g, p, u, v, 0.145, 0.12, up, 2 * h)
     _same(ref, got, 1e-9)
+
+
+def test_block_max_equals_brute_force() -> None:
+    rng = np.random.default_rng(7)
+    d = rng.uniform(-0.1, 0.1, (37, 50))
+    d[rng.random(d.shape) < 0.05] = np.nan
+    for size in (1, 3, 8, 64):
+        got = block_max(d, size)
+        assert got.shape == (-(-37 // size), -(-50 // size))
+        for i in range(got.shape[0]):
+            for j in range(got.shape[1]):
+                cells = d[i * size : (i + 1) * size, j * size : (j + 1) * size]
+                pad = cells.shape != (size, size)  # past the edge: blocking
+                want = 1.0e3 if (pad or np.isnan(cells).any()) else cells.max()
+                assert got[i, j] == want
+
+
+def _roll_inputs(
+    rng: np.random.Generator, g: Grid, n: int, on_plane: tuple[float, float, float] | None
+) -> tuple[np.ndarray, ...]:
+    """Pivots, axes, across vectors and upper limits over grid ``g``; with ``on_plane``
+    (c, gx, gy: D = c + gx x + gy y), pivots on the plane and axes in it, so that every cell's
+    elevation is zero up to rounding (the pruning's bound is as tight as it gets)."""
+    h = g.resolution
+    rows, cols = g.d.shape
+    # mostly far enough inside for the body to stay on the grid, some near the edges
+    x = g.origin[0] + cols * h * np.where(
+        rng.random(n) < 0.8, rng.uniform(0.4, 0.6, n), rng.random(n)
+    )
+    y = g.origin[1] + rows * h * np.where(
+        rng.random(n) < 0.8, rng.uniform(0.4, 0.6, n), rng.random(n)
+    )
+    yaw = rng.uniform(0, 2 * math.pi, n)
+    yaw[: n // 4] = rng.choice([0.0, 0.5 * math.pi, math.pi, -0.5 * math.pi], n // 4)
+    hx, hy = np.cos(yaw), np.sin(yaw)
+    if on_plane is None:
+        z = rng.uniform(0.0, 0.12, n)
+        pitch = rng.uniform(-0.6, 0.6, n)
+        pitch[:5] = 0.0
+    else:
+        c, gx, gy = on_plane
+        z = c + gx * x + gy * y
+        z[::3] += rng.choice([0.0, 0.003, 0.01], z[::3].size)
+        pitch = -np.arctan(gx * hx + gy * hy)  # nose down when the plane falls ahead
+    u = rotation(yaw, pitch, np.zeros(n))[:, :, 0]
+    v = np.column_stack([np.sin(yaw), -np.cos(yaw), np.zeros(n)])  # toward the right side
+    v[::2] *= -1.0
+    up = rng.uniform(0.3, 0.9, n)
+    up[::5] = 0.0  # blocked already at a level body
+    return np.column_stack([x, y, z]), u, v, up
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("block", [1, 3, 8])
+def test_roll_kernel_pruning_equals_numpy(seed: int, block: int) -> None:
+    """The block pruning on terrains where it is tight: flat and planar ground with the
+    body resting on it (every cell's elevation ties up to rounding), terraces (exact ties)
+    and random bumps, at block sizes that do and do not divide the grid."""
+    rng = np.random.default_rng(120 + seed)
+    h = 0.003
+    rows, cols = 150, 170
+    yy, xx = np.mgrid[0:rows, 0:cols] * h
+    kind = seed % 3
+    plane = None
+    if kind == 0:  # flat or planar
+        plane = (0.02, float(rng.choice([0.0, 0.2])), float(rng.choice([0.0, -0.1])))
+        d = plane[0] + plane[1] * xx + plane[2] * yy
+    elif kind == 1:  # terraces: exact ties between many cells
+        d = np.floor(xx / 0.05) * 0.005 + np.floor(yy / 0.07) * 0.003
+    else:
+        d = rng.uniform(0.0, 0.03, (rows, cols))
+    d[:12, :12][rng.random((12, 12)) < 0.3] = np.nan  # unknown cells in one corner only
+    g = Grid(d, h, (0.0, 0.0))
+    p, u, v, up = (np.ascontiguousarray(a) for a in _roll_inputs(rng, g, 80, plane))
+    ref = roll_first_contact_numpy(g, p, u, v, 0.145, 0.12, up, 2 * h)
+    got = roll_first_contact(g, p, u, v, 0.145, 0.12, up, 2 * h, block=block)
+    # bit for bit what the kernel gives when it visits every cell, and as close to the numpy
+    # reference as the plain scan always was
+    every = np.empty(p.shape[0])
+    roll_first_contact_kernel(
+        *_grid_args(g),
+        g.blocks(block),
+        block,
+        False,
+        p,
+        u,
+        v,
+        0.145,
+        0.12,
+        up,
+        2 * h,
+        every,
+    )
+    assert np.array_equal(every, got)
+    _same(ref, got, 1e-9)
+    assert np.isfinite(ref).any() and np.isposinf(ref).any()
+    # the pruning is at work here: block maxima too low by 1 cm change results
+    low = np.empty(p.shape[0])
+    roll_first_contact_kernel(
+        *_grid_args(g), g.blocks(block) - 0.01, block, True, p, u, v, 0.145, 0.12, up, 2 * h, low
+    )
+    assert not np.array_equal(low, got)
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("block", [1, 3, 8])
+def test_tilted_kernel_pruning_equals_numpy(seed: int, block: int) -> None:
+    """The block pruning of the flipper contact where it is tight: flippers of a body resting
+    on flat or planar ground (the cells ahead tie up to rounding or exactly), on terraces and
+    on random bumps, front and rear, level and rolled, at several block sizes."""
+    rng = np.random.default_rng(200 + seed)
+    h = 0.003
+    rows, cols = 120, 130
+    yy, xx = np.mgrid[0:rows, 0:cols] * h
+    kind = seed % 3
+    if kind == 0:
+        gx = float(rng.choice([0.0, 0.25]))
+        d = 0.02 + gx * xx
+    elif kind == 1:
+        d = np.floor(xx / 0.04) * 0.01 + np.floor(yy / 0.09) * 0.004
+    else:
+        d = rng.uniform(0.0, 0.04, (rows, cols))
+    d[:10, :10][rng.random((10, 10)) < 0.3] = np.nan  # unknown cells in one corner only
+    g = Grid(d, h, (0.0, 0.0))
+    n = 120
+    frac = np.where(rng.random((n, 2)) < 0.85, rng.uniform(0.3, 0.7, (n, 2)), rng.random((n, 2)))
+    x, y = frac[:, 0] * cols * h, frac[:, 1] * rows * h
+    yaw = rng.uniform(0, 2 * math.pi, n)
+    yaw[: n // 3] = rng.choice([0.0, 0.5 * math.pi, math.pi], n // 3)
+    slope = 0.25 if kind == 0 else 0.0
+    pitch = -np.arctan(slope * np.cos(yaw))  # along the ground when it is planar
+    pitch[n // 2 :] += rng.uniform(-0.4, 0.4, n - n // 2)
+    roll = np.where(rng.random(n) < 0.5, 0.0, rng.uniform(-0.5, 0.5, n))
+    i = np.clip(np.rint(y / h).astype(int), 0, rows - 1)
+    j = np.clip(np.rint(x / h).astype(int), 0, cols - 1)
+    z = np.nan_to_num(d[i, j], nan=0.05) + np.where(rng.random(n) < 0.6, 0.0, 0.01)
+    r = rotation(yaw, pitch, roll)
+    sign = np.where(rng.random(n) < 0.5, 1.0, -1.0)[:, None]  # front or rear flipper
+    p = np.column_stack([x, y, z])
+    e1 = np.ascontiguousarray(sign * r[:, :, 0])
+    e2 = np.ascontiguousarray(r[:, :, 2])
+    lo = np.full(n, math.radians(-90))
+    hi = np.full(n, math.radians(56))
+    hi[::4] = rng.uniform(0.2, 1.2, n // 4)
+    ref = tilted_first_contact_numpy(g, p, e1, e2, 0.135, lo, hi)
+    got = tilted_first_contact(g, p, e1, e2, 0.135, lo, hi, block=block)
+    every = np.empty(n)
+    tilted_first_contact_kernel(
+        *_grid_args(g), g.blocks(block), block, False, p, e1, e2, 0.135, lo, hi, every
+    )
+    assert np.array_equal(every, got)
+    _same(ref, got, 1e-9)
+    assert np.isfinite(ref).sum() > n // 4
+    # the pruning is at work here: block maxima too low by 1 cm change results
+    low = np.empty(n)
+    tilted_first_contact_kernel(
+        *_grid_args(g), g.blocks(block) - 0.01, block, True, p, e1, e2, 0.135, lo, hi, low
+    )
+    assert not np.array_equal(low, got)
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("block", [1, 3, 8])
+def test_segments_clear_equals_segment_gaps(seed: int, block: int) -> None:
+    """``segments_clear`` against ``segment_gaps``' min_gap >= -tol with no unknown or outside
+    cell, and bit for bit against the kernel evaluating every segment: random terrains with
+    holes and edges, and flat ground with segments exactly at, just above and just below the
+    clearance tolerance (where the pruning's bound is tight)."""
+    rng = np.random.default_rng(600 + seed)
+    tol, eps = 0.002, 0.005
+    if seed % 2:
+        g = _grid(rng, stepped=seed % 3 == 0)
+    else:
+        g = Grid(np.full((60, 70), 0.03), 0.003, (0.0, 0.0))
+        g.d[:5, :5] = np.nan
+    h = g.resolution
+    rows, cols = g.d.shape
+    n = 600
+    a = np.column_stack(
+        [rng.uniform(-0.02, cols * h, n), rng.uniform(-0.02, rows * h, n), rng.uniform(0, 0.12, n)]
+    )
+    b = a + np.column_stack(
+        [rng.normal(0, 0.08, n), rng.normal(0, 0.08, n), rng.normal(0, 0.03, n)]
+    )
+    b[:30, :2] = a[:30, :2]  # vertical segments
+    b[30:90, 1] = a[30:90, 1]  # along x, as the tracks of a body heading along x
+    if seed % 2 == 0:  # level segments at the tolerance
+        level = 0.03 - tol + rng.choice([0.0, 1e-12, -1e-12, 1e-9, 2e-9, -1e-9], n)
+        a[90:400, 2] = level[90:400]
+        b[90:400, 2] = level[90:400]
+    sg = segment_gaps(g, a, b, eps)
+    ref = ~((sg.min_gap < -tol) | sg.unknown | sg.outside)
+    got = segments_clear(g, a, b, eps, tol, block=block)
+    every = np.empty(n, bool)
+    segments_clear_kernel(
+        *_grid_args(g), g.blocks(block), block, False, _points(a), _points(b), eps, tol, every
+    )
+    assert np.array_equal(ref, got)
+    assert np.array_equal(every, got)
+    assert got.any() and not got.all()
+    if seed % 2:
+        return  # holes almost everywhere: segments are rarely clear, by bound or exactly
+    # on the flat ground the pruning is at work: block maxima too low by 1 cm clear some that
+    # are not
+    low = np.empty(n, bool)
+    segments_clear_kernel(
+        *_grid_args(g), g.blocks(block) - 0.01, block, True, _points(a), _points(b), eps, tol, low
+    )
+    assert not np.array_equal(low, got)
