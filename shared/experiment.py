@@ -333,8 +333,8 @@ def _run_job(
         emap = load_map(job.case.spec, (0.0, 0.0), (settings.goal, 0.0))
         try:
             render_run(log, emap, robot, physics_settings(sc), case_dir)
-        except ValueError as exc:  # nothing valid recorded: the report says what it has
-            result["render"] = f"not made: {exc}"
+        except Exception as exc:  # noqa: BLE001 - a renderer failure costs the picture only
+            result["render"] = f"not made: {type(exc).__name__}: {exc}"
     path = job.path(out)
     path.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(path, result)

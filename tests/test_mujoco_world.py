@@ -221,3 +221,32 @@ def test_a_recorded_run_renders_to_a_strip_and_an_animation(tmp_path: Path) -> N
     assert all(np.abs(a - b).mean() > 0.5 for a, b in zip(frames, frames[1:], strict=False))
     with pytest.raises(ValueError, match="no valid pose"):
         render_run(RunLog.empty(), FLAT, ROBOT, PhysicsSettings(), tmp_path)
+
+
+def test_a_process_that_simulates_can_render_without_mujoco_gl_set() -> None:
+    """flipper experiment steps a world and then renders in one process: the world's first
+    import of mujoco must choose the headless backend, or the renderer fails (it did)."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import numpy as np\n"
+        "from services.sim.mjcf import PhysicsSettings\n"
+        "from services.sim.mujoco_world import MujocoWorld\n"
+        "from services.sim.render import render_frames\n"
+        "from shared.maps import load_map\n"
+        "from shared.robot import load_robot\n"
+        "robot = load_robot(None)\n"
+        "emap = load_map('flat', (0, 0), (0.5, 0))\n"
+        "w = MujocoWorld(emap, robot)\n"
+        "p, q = w.mocap()\n"
+        "f = render_frames(emap, robot, PhysicsSettings(), p[None], q[None], np.zeros((1, 4)))\n"
+        "print(f.shape, float(f.std()) > 5.0)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    r = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip().endswith("True"), r.stdout

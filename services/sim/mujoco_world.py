@@ -20,6 +20,7 @@ as for the quasi-static world). Leaving the terrain raises :class:`WorldError`.
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Sequence
 from typing import Any
 
@@ -41,6 +42,9 @@ DROP_HEIGHT = 0.002  # m above its quasi-static rest pose the robot is placed
 
 
 def _mujoco() -> Any:
+    # the renderer (services.sim.render) needs its GL backend chosen before mujoco's first
+    # import; headless EGL unless the user chose another
+    os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         import mujoco
     except ImportError as exc:  # pragma: no cover - an install problem, said clearly
