@@ -1,7 +1,9 @@
-"""``flipper-servo-driver``: drives the servos (``sim`` backend now; ``dynamixel`` later).
+"""``flipper-servo-driver``: drives the servos (the ``sim`` or the ``dynamixel`` backend).
 
 - Subscribes ``servo/command`` (latest value); every command is clamped
-  (``services.servo_driver.limits``: track speed, flipper range and rate) and sent at once.
+  (``services.servo_driver.limits``: track speed, flipper range and rate) and sent at once;
+  the ``state_rate`` tick sends again only in a period that had none (the watchdog, the rate
+  limit carrying on), so the servos get one write per command, not two.
 - Watchdog: no command for ``[servo_driver] watchdog`` s (default 0.1) -> the tracks are
   commanded to zero (the flippers hold), and ``servo/state`` says ``watchdog: true``.
 - Publishes ``servo/state`` at ``state_rate`` Hz (default 100) with what the servos measure;
@@ -97,6 +99,7 @@ def _body(ctx: ServiceContext) -> None:
     next_tick = time.monotonic()
     seen = 0
     fired = False
+    sent_since_tick = False  # a command was sent on arrival since the last tick
     ctx.ready()
     try:
         while not ctx.stop.is_set():
@@ -115,9 +118,14 @@ def _body(ctx: ServiceContext) -> None:
                     )
                 else:
                     backend.send(core.targets(now))
+                    sent_since_tick = True
             if now >= next_tick:
                 targets = core.targets(now)
-                backend.send(targets)
+                # a command sent on arrival this period already drove the servos: the tick
+                # sends only when none came (the watchdog's stop, the rate limit's next step)
+                if not sent_since_tick or targets.watchdog:
+                    backend.send(targets)
+                sent_since_tick = False
                 if targets.watchdog and not fired:
                     ctx.log.warning(
                         "watchdog: no command for %.0f ms, tracks stopped", 1e3 * sc.watchdog

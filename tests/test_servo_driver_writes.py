@@ -1,0 +1,47 @@
+"""The servo driver writes each command to the servos once (on arrival), and its tick writes
+only in a period without one: one write per command, not two (issue 3: the servo bus's
+cycle time; in simulation, sim/joints/command's traffic)."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from shared.codec import decode, encode
+from shared.messages import ServoCommand, SimJointsCommand
+from tests.system_harness import Collector, stack, wait_for
+
+pytestmark = [pytest.mark.slow, pytest.mark.realtime, pytest.mark.xdist_group("realtime")]
+
+
+def test_one_servo_write_per_command_and_the_tick_fills_the_gaps() -> None:
+    with stack(("router", "sim", "servo_driver")) as st:
+        k = st.keys
+        writes = Collector(st.session, k.sim_joints_command)
+        pub = st.session.declare_publisher(k.servo_command, express=True)
+        try:
+            wait_for(lambda: writes.snapshot(), 5, "the driver's first write")
+            cmd = ServoCommand(
+                track_left=0.02, track_right=0.02, alpha_l=0, alpha_r=0, beta_l=0, beta_r=0
+            )
+            # 100 Hz commands for 2 s
+            t0 = time.monotonic()
+            n = 0
+            while time.monotonic() - t0 < 2.0:
+                pub.put(encode(cmd))
+                n += 1
+                time.sleep(max(0.0, t0 + n * 0.01 - time.monotonic()))
+            t1 = time.monotonic()
+            during = [d for t, d in writes.snapshot() if t0 + 0.1 <= t <= t1]
+            rate = len(during) / (t1 - t0 - 0.1)
+            print(f"{n} commands in 2 s: {rate:.0f} servo writes per second")
+            assert 85 <= rate <= 130, rate  # ~100: one per command (two would be ~200)
+            # the commands stop: the tick keeps writing, the watchdog's stop among them
+            time.sleep(0.5)
+            after = [decode(d, SimJointsCommand) for t, d in writes.snapshot() if t > t1 + 0.2]
+            assert len(after) >= 20, len(after)
+            assert all(c.track_left == 0.0 and c.track_right == 0.0 for c in after)
+        finally:
+            writes.close()
+            pub.undeclare()
