@@ -71,3 +71,29 @@ def test_unknown_cells_on_the_path_block() -> None:
     inflated = inflate_map(ElevationMap(h, RES, emap.origin, source="hole"), 0.035)
     b = first_blocked(q, 0, inflated, robot, PlannerConfig())
     assert b is not None and b.check == "unknown_cell"
+
+
+def test_the_path_is_checked_with_the_plan_s_own_settings() -> None:
+    """check_settings reads the plan's planner entry; a looser clearance tolerance there
+    decides a shallow patch the defaults would call blocking; a plan without valid settings
+    gives the defaults and says so."""
+    from services.follower.path_watch import check_settings
+
+    robot = load_robot()
+    emap = _flat()
+    q = _plan(emap)
+    loose = PlannerConfig(tol=0.02)
+    cfg, own = check_settings({"planner": loose.model_dump(mode="json")})
+    assert own and cfg == loose
+    for doc in ({}, {"planner": {"name": "baseline"}}, {"planner": "x"}):
+        cfg, own = check_settings(doc)  # type: ignore[arg-type]
+        assert not own and cfg == PlannerConfig()
+    h = emap.heights.copy()
+    cols = np.arange(h.shape[1]) * RES + emap.origin[0]
+    h[:, (cols >= 0.40) & (cols <= 0.50)] = 0.01  # 1 cm: within 2 cm, beyond the default
+    inflated = inflate_map(
+        ElevationMap(h, RES, emap.origin, source="shallow"), robot.geometry.wheel_radius
+    )
+    assert PlannerConfig().tol < 0.01
+    assert first_blocked(q, 0, inflated, robot, PlannerConfig()) is not None
+    assert first_blocked(q, 0, inflated, robot, loose) is None

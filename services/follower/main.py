@@ -49,7 +49,7 @@ from services.follower.control import (
     progress,
     stop,
 )
-from services.follower.path_watch import Blocked, first_blocked
+from services.follower.path_watch import Blocked, check_settings, first_blocked
 from shared.codec import MessageError, decode, encode
 from shared.contact import warm_up
 from shared.deployment import DeploymentConfig
@@ -88,7 +88,6 @@ log = logging.getLogger("flipper.follower")
 IDLE_STATUS_PERIOD = 1.0
 START_POSE_MAX_AGE = 0.5  # s: a pose older than this cannot vouch for the start
 REPLAN_STOP_WAIT = 1.0  # s the map watch waits for the loop to stop a blocked run
-PATH_CHECK = PlannerConfig()  # the planner's clearance tolerance, for the path watch
 
 
 class _ExecuteError(Exception):
@@ -104,6 +103,8 @@ class Run:
     plan: FollowPlan
     state: FollowerState
     doc: dict[str, Any] = field(default_factory=dict)  # the plan document
+    # the clearance settings the map watch checks the rest of the path with: the plan's own
+    check: PlannerConfig = field(default_factory=PlannerConfig)
 
 
 @dataclass(frozen=True)
@@ -284,7 +285,13 @@ class Follower:
             raise _ExecuteError(
                 "precondition", f"not reachable (stop_on_link_loss): {', '.join(gone)}"
             )
-        run = Run(secrets.token_hex(6), plan, initial_state(time.monotonic()), dict(doc))
+        check, own = check_settings(doc)
+        run = Run(secrets.token_hex(6), plan, initial_state(time.monotonic()), dict(doc), check)
+        if not own:
+            log.info(
+                "run %s: the plan has no planner settings; the map watch uses the defaults",
+                run.run_id,
+            )
         # the plan goes out before the run's first status, so a recorder files it first
         self.ctx.session.put(
             self.ctx.keys.follower_plan,
@@ -323,7 +330,7 @@ class Follower:
                 continue  # the map the plan was made on
             t0 = time.perf_counter()
             b = first_blocked(
-                run.plan.configurations, run.state.target_index, inflated, self.robot, PATH_CHECK
+                run.plan.configurations, run.state.target_index, inflated, self.robot, run.check
             )
             took = time.perf_counter() - t0
             if b is None:

@@ -29,6 +29,21 @@ class Blocked:
     clearance: float  # m (negative: below the terrain)
 
 
+def check_settings(plan_doc: dict[str, object]) -> tuple[PlannerConfig, bool]:
+    """The planner settings a plan's path was checked with (its ``planner`` entry, as the
+    planner writes it), and whether they were there: a plan from elsewhere (a baseline, an
+    edited file) without valid settings gives the defaults and False, for the caller to say."""
+    from pydantic import ValidationError
+
+    planner = plan_doc.get("planner")
+    if isinstance(planner, dict):
+        try:
+            return PlannerConfig.model_validate(planner), True
+        except ValidationError:
+            pass
+    return PlannerConfig(), False
+
+
 def first_blocked(
     configurations: FloatArray,
     start: int,
