@@ -528,6 +528,15 @@ def table_markdown(
         cells = ["-" if PAPER_TABLE[kind][a] is None else str(PAPER_TABLE[kind][a]) for a in ANGLES]
         lines.append(f"| {kind} | " + " | ".join(cells) + " |")
     lines.append("")
+    for friction in frictions:
+        why = disagreements(results, float(friction))
+        if why:
+            lines += [
+                f"**Where the simulation (planned, friction {friction:g}) and the paper disagree**",
+                "",
+            ]
+            lines += [f"- {w}" for w in why]
+            lines.append("")
     others = [c for c in cases if c.kind is None]
     if others:
         lines += [
@@ -551,6 +560,80 @@ def table_markdown(
                         lines.append(f"| {c.spec} | {variant} | {friction:g} | {ok}/{n} |")
         lines.append("")
     return "\n".join(lines)
+
+
+def _why(runs: list[dict[str, Any]], crossed: bool) -> str:
+    """What the runs of one case did, in a sentence: how they crossed (``crossed``: most
+    did), or the commonest way they failed."""
+    failed = [r for r in runs if not r["success"]]
+    if crossed:
+        good = [r for r in runs if r["success"]]
+        pitch = max(abs(r.get("peak_pitch") or 0.0) for r in good)
+        roll = max(abs(r.get("peak_roll") or 0.0) for r in good)
+        return (
+            f"{len(good)} of {len(runs)} simulated runs crossed (peak pitch "
+            f"{math.degrees(pitch):.0f} deg, roll {math.degrees(roll):.0f} deg): the simulated "
+            f"robot is more forgiving here"
+        )
+    modes: dict[str, list[dict[str, Any]]] = {}
+    for r in failed:
+        if r["outcome"] == "refused":
+            key = "refused"
+        elif r["outcome"] == "done":
+            bad = [k for k, v in r.get("checks", {}).items() if not v]
+            key = "done but " + ", ".join(bad)
+        else:
+            key = r["outcome"] + (": " + r["reason"].split(":")[0] if r.get("reason") else "")
+        modes.setdefault(key, []).append(r)
+    key, rs = max(modes.items(), key=lambda kv: len(kv[1]))
+    n = f"{len(rs)} of {len(runs)}"
+    s_values = [r["final_s"] for r in rs if r.get("final_s") is not None]
+    if not s_values:
+        where = ""
+    elif max(s_values) - min(s_values) < 0.0005:
+        where = f" at s = {min(s_values):.3f} m"
+    else:
+        where = f" at s = {min(s_values):.3f} to {max(s_values):.3f} m"
+    if key == "refused":
+        return f"the planner refused it ({rs[0]['reason']})"
+    if key.startswith("done but"):
+        errs = [1e3 * r["final_position_error"] for r in rs if r.get("final_position_error")]
+        extra = f" (final errors {min(errs):.0f} to {max(errs):.0f} mm)" if errs else ""
+        return f"{n} runs reached the end but failed {key[9:]}{extra}"
+    if key.startswith("stalled"):
+        return f"{n} runs stalled{where}: the tracks turned, the robot did not advance"
+    if key.startswith("stopped: corridor"):
+        return f"{n} runs left the 5 cm corridor{where}, sliding sideways"
+    if key.startswith("rollover"):
+        return f"{n} runs rolled over{where}"
+    return f"{n} runs ended {key}{where}"
+
+
+def disagreements(results: list[dict[str, Any]], friction: float) -> list[str]:
+    """A sentence per paper case whose simulated verdict (most runs) differs from the paper's
+    real robot, saying what the simulated runs did."""
+    out = []
+    for kind in KINDS:
+        for a in ANGLES:
+            paper = PAPER_TABLE[kind][a]
+            runs = [
+                r
+                for r in results
+                if r["case"] == f"{kind}:angle={a}"
+                and r["variant"] == "planned"
+                and r["friction"] == friction
+            ]
+            if paper is None or not runs:
+                continue
+            ok = sum(r["success"] for r in runs)
+            sim = 1 if 2 * ok > len(runs) else 0
+            if sim != paper:
+                verdict = "succeeded" if paper else "failed"
+                here = f"{ok}/{len(runs)}"
+                out.append(
+                    f"{kind} {a} deg (the paper's robot {verdict}, here {here}): {_why(runs, sim == 1)}."
+                )
+    return out
 
 
 def write_tables(

@@ -127,3 +127,35 @@ def test_a_reduced_experiment_runs_and_is_resumable(tmp_path: Path) -> None:
     )
     with pytest.raises(ExperimentError, match="other settings"):
         run_experiment(cases, [0.7], Settings(starts=3), out, jobs=1)
+
+
+def test_each_disagreement_with_the_paper_gets_a_sentence() -> None:
+    """A case the paper's robot crossed but the simulation did not (or the other way) gets
+    one sentence saying what the simulated runs did; agreeing cases get none."""
+    from shared.experiment import disagreements
+
+    def run(case: str, ok: bool, outcome: str, s: float, reason: str | None = None) -> dict:
+        return {
+            "case": case,
+            "variant": "planned",
+            "friction": 0.7,
+            "success": ok,
+            "outcome": outcome,
+            "reason": reason,
+            "final_s": s,
+            "checks": {},
+            "peak_pitch": 0.5,
+            "peak_roll": 0.1,
+        }
+
+    runs = [run("step:angle=0", False, "stalled", 0.445) for _ in range(3)]
+    runs += [run("step:angle=5", True, "done", 0.688) for _ in range(3)]  # agrees (1)
+    runs += [run("step:angle=35", True, "done", 0.688) for _ in range(2)]
+    runs += [run("step:angle=35", False, "stopped", 0.5, "corridor: 5.1 cm to the right")]
+    runs += [run("iramp:angle=35", False, "stopped", 0.4, "corridor: 5.0 cm")]  # agrees (0)
+    why = disagreements(runs, 0.7)
+    assert len(why) == 2, why
+    assert why[0].startswith("step 0 deg (the paper's robot succeeded, here 0/3)")
+    assert "3 of 3 runs stalled at s = 0.445 m" in why[0]
+    assert why[1].startswith("step 35 deg (the paper's robot failed, here 2/3)")
+    assert "2 of 3 simulated runs crossed (peak pitch 29 deg, roll 6 deg)" in why[1]
