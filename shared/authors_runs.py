@@ -122,7 +122,7 @@ def authors_plan_document(stem: str, robot: RobotModel, data_dir: Path) -> dict[
     from shared.contact import Grid
     from shared.inflation import inflate_map
     from shared.maps import authors_run_end, load_authors_png
-    from shared.plan_io import FRAME, LAYOUT, SCHEMA
+    from shared.plan_io import FRAME, SCHEMA, map_entry
     from shared.plan_io import configurations_to_dicts as to_dicts
     from shared.planner import PlanResult
     from shared.planner_config import PlannerConfig
@@ -140,18 +140,10 @@ def authors_plan_document(stem: str, robot: RobotModel, data_dir: Path) -> dict[
     assessment = Checker(grid, robot, cfg).assess(q)
     s = q[:, OX].copy()  # heading 0 from the origin
     result = PlanResult(q, s, assessment, 0.0)
-    rows, cols = emap.shape
     return {
         "schema": SCHEMA,
         "frame": FRAME,
-        "map": {
-            "source": emap.source,
-            "sha256": emap.sha256(),
-            "resolution": float(emap.resolution),
-            "shape": [int(rows), int(cols)],
-            "origin": [float(v) for v in emap.origin],
-            "layout": LAYOUT,
-        },
+        "map": map_entry(emap),
         "radius": float(robot.geometry.wheel_radius),
         "start": [0.0, 0.0],
         "goal": [float(authors_run_end(stem)), 0.0],

@@ -182,6 +182,39 @@ def _write(path: Path, data: bytes, mode: int) -> None:
         os.close(fd)
 
 
+def prepare_directory(d: Path, files: Sequence[Path], *, force: bool) -> None:
+    """Make the credentials directory ``d`` (0700) for ``files``: FileExistsError naming
+    those already there unless ``force``, which removes them (never a silent overwrite)."""
+    existing = [f for f in files if f.exists()]
+    if existing and not force:
+        raise FileExistsError(
+            f"{d} already has credentials ({', '.join(f.name for f in existing)}); "
+            f"--force replaces them all"
+        )
+    d.mkdir(mode=0o700, parents=True, exist_ok=True)
+    os.chmod(d, 0o700)
+    for f in existing:
+        f.unlink()
+
+
+def check_private(path: Path, what: str, *, private: bool = True) -> Path:
+    """``path`` if it is a regular file (and, ``private``, readable by its owner only);
+    CertificateError naming it otherwise."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise CertificateError(
+            f"{what} {path} does not exist (flipper security init makes it)"
+        ) from None
+    if not stat.S_ISREG(st.st_mode):
+        raise CertificateError(f"{what} {path} is not a file")
+    if private and st.st_mode & 0o077:
+        raise CertificateError(
+            f"{what} {path} is readable by others (mode {stat.S_IMODE(st.st_mode):o}); chmod 600 it"
+        )
+    return path
+
+
 def init_certificates(
     directory: str | Path,
     identities: Sequence[str],
@@ -202,16 +235,7 @@ def init_certificates(
     files = [ca_file(d), ca_key_file(d)]
     for ident in identities:
         files += [cert_file(d, ident), key_file(d, ident)]
-    existing = [f for f in files if f.exists()]
-    if existing and not force:
-        raise FileExistsError(
-            f"{d} already has credentials ({', '.join(f.name for f in existing)}); "
-            f"--force replaces them all"
-        )
-    d.mkdir(mode=0o700, parents=True, exist_ok=True)
-    os.chmod(d, 0o700)
-    for f in existing:
-        f.unlink()
+    prepare_directory(d, files, force=force)
     ca_key, ca_cert = make_ca(ca_name, days)
     _write(ca_file(d), _cert_pem(ca_cert), 0o644)
     _write(ca_key_file(d), _key_pem(ca_key), 0o600)
@@ -228,18 +252,7 @@ def init_certificates(
 
 
 def _read(path: Path, what: str, *, private: bool) -> bytes:
-    try:
-        st = path.stat()
-    except FileNotFoundError:
-        raise CertificateError(
-            f"{what} {path} does not exist (flipper security init makes it)"
-        ) from None
-    if not stat.S_ISREG(st.st_mode):
-        raise CertificateError(f"{what} {path} is not a file")
-    if private and st.st_mode & 0o077:
-        raise CertificateError(
-            f"{what} {path} is readable by others (mode {stat.S_IMODE(st.st_mode):o}); chmod 600 it"
-        )
+    check_private(path, what, private=private)
     try:
         return path.read_bytes()
     except OSError as exc:
@@ -311,9 +324,11 @@ __all__ = [
     "ca_key_file",
     "cert_file",
     "check_identity",
+    "check_private",
     "init_certificates",
     "issue",
     "key_file",
     "load_certificate",
     "make_ca",
+    "prepare_directory",
 ]

@@ -131,7 +131,7 @@ def _planned_doc(case: Case, settings: Settings) -> dict[str, Any]:
     from shared.contact import warm_up
     from shared.inflation import inflate_map
     from shared.maps import load_map
-    from shared.plan_io import plan_to_dict, refusal_to_dict
+    from shared.plan_io import refusal_to_dict
     from shared.planner import Planner
     from shared.planner_config import PlannerConfig
     from shared.robot import load_robot
@@ -147,13 +147,23 @@ def _planned_doc(case: Case, settings: Settings) -> dict[str, Any]:
     took = time.perf_counter() - t0
     if result.refusal is not None:
         return {"refusal": refusal_to_dict(result.refusal), "planning_time": took}
+    return _document(result, emap, inflated, settings)
+
+
+def _document(result: Any, emap: Any, inflated: Any, settings: Settings) -> dict[str, Any]:
+    """The plan document of a path from the origin to the run's end on ``emap``."""
+    from shared.plan_io import plan_to_dict
+    from shared.planner_config import PlannerConfig
+    from shared.robot import load_robot
+
+    cfg = PlannerConfig(**settings.planner)
     return plan_to_dict(
         result,
         emap=emap,
         inflated=inflated,
-        robot=robot,
-        start=start,
-        goal=goal,
+        robot=load_robot(None),
+        start=(0.0, 0.0),
+        goal=(settings.goal, 0.0),
         step=cfg.step,
         cfg=cfg,
     )
@@ -168,7 +178,6 @@ def baseline_doc(spec: str, settings: Settings) -> dict[str, Any]:
     from shared.inflation import inflate_map
     from shared.kinematics import ALPHA_L, NQ, OX, OY, OZ
     from shared.maps import load_map
-    from shared.plan_io import plan_to_dict
     from shared.planner import PlanResult
     from shared.planner_config import PlannerConfig
     from shared.robot import load_robot
@@ -185,16 +194,7 @@ def baseline_doc(spec: str, settings: Settings) -> dict[str, Any]:
     q[:, OZ] = np.nan_to_num(grid.at(q[:, OX], q[:, OY]), nan=robot.geometry.wheel_radius)
     q[:, ALPHA_L:] = np.asarray(settings.baseline_posture)
     assessment = Checker(grid, robot, cfg).assess(q)
-    doc = plan_to_dict(
-        PlanResult(q, s, assessment, 0.0),
-        emap=emap,
-        inflated=inflated,
-        robot=robot,
-        start=start,
-        goal=goal,
-        step=cfg.step,
-        cfg=cfg,
-    )
+    doc = _document(PlanResult(q, s, assessment, 0.0), emap, inflated, settings)
     doc["planner"] = {"name": "baseline: straight path, flippers held", "step": cfg.step}
     doc["planning_time"] = 0.0
     return doc
@@ -630,9 +630,8 @@ def disagreements(results: list[dict[str, Any]], friction: float) -> list[str]:
             if sim != paper:
                 verdict = "succeeded" if paper else "failed"
                 here = f"{ok}/{len(runs)}"
-                out.append(
-                    f"{kind} {a} deg (the paper's robot {verdict}, here {here}): {_why(runs, sim == 1)}."
-                )
+                why = _why(runs, sim == 1)
+                out.append(f"{kind} {a} deg (the paper's robot {verdict}, here {here}): {why}.")
     return out
 
 

@@ -145,6 +145,20 @@ def refusal_to_dict(refusal: Refusal) -> dict[str, Any]:
     }
 
 
+def map_entry(emap: ElevationMap, sha256: str | None = None) -> dict[str, Any]:
+    """A plan's ``map`` entry: the raw map's source, identity (``sha256``, default the map's
+    own), resolution, shape, origin and layout."""
+    rows, cols = emap.shape
+    return {
+        "source": emap.source,
+        "sha256": sha256 if sha256 is not None else emap.sha256(),
+        "resolution": float(emap.resolution),
+        "shape": [int(rows), int(cols)],
+        "origin": _xy(emap.origin),
+        "layout": LAYOUT,
+    }
+
+
 def plan_to_dict(
     result: PlanResult,
     *,
@@ -177,18 +191,10 @@ def plan_to_dict(
         raise ValueError(
             f"the inflated map's origin {inflated.origin} differs from the map's {emap.origin}"
         )
-    rows, cols = emap.shape
     return {
         "schema": SCHEMA,
         "frame": FRAME,
-        "map": {
-            "source": emap.source,
-            "sha256": map_sha256 if map_sha256 is not None else emap.sha256(),
-            "resolution": float(emap.resolution),
-            "shape": [int(rows), int(cols)],
-            "origin": _xy(emap.origin),
-            "layout": LAYOUT,
-        },
+        "map": map_entry(emap, map_sha256),
         "radius": float(robot.geometry.wheel_radius),
         "start": _xy(start),
         "goal": _xy(goal),

@@ -76,7 +76,6 @@ import argparse
 import json
 import os
 import secrets
-import stat
 import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -88,7 +87,9 @@ from shared.certificates import (
     DEFAULT_ROUTER_HOSTS,
     CertificateError,
     check_identity,
+    check_private,
     init_certificates,
+    prepare_directory,
 )
 from shared.deployment import (
     IDENTITIES,
@@ -343,19 +344,9 @@ def users_file(credentials: str | Path) -> Path:
 
 def _private_file(path: Path, what: str) -> Path:
     try:
-        st = path.stat()
-    except FileNotFoundError:
-        raise DeploymentError(
-            f"security: {what} {path} does not exist (flipper security init makes it)"
-        ) from None
-    if not stat.S_ISREG(st.st_mode):
-        raise DeploymentError(f"security: {what} {path} is not a file")
-    if st.st_mode & 0o077:
-        raise DeploymentError(
-            f"security: {what} {path} is readable by others (mode {stat.S_IMODE(st.st_mode):o});"
-            f" chmod 600 it"
-        )
-    return path
+        return check_private(path, what)
+    except CertificateError as exc:
+        raise DeploymentError(f"security: {exc}") from None
 
 
 def read_password(credentials: str | Path, identity: str) -> str:
@@ -425,16 +416,7 @@ def init_credentials(
     """
     d = Path(directory)
     files = [password_file(d, i) for i in identities] + [users_file(d)]
-    existing = [f for f in files if f.exists()]
-    if existing and not force:
-        raise FileExistsError(
-            f"{d} already has credentials ({', '.join(f.name for f in existing)}); "
-            f"--force replaces them all"
-        )
-    d.mkdir(mode=0o700, parents=True, exist_ok=True)
-    os.chmod(d, 0o700)
-    for f in existing:
-        f.unlink()
+    prepare_directory(d, files, force=force)
     passwords = {i: secrets.token_urlsafe(24) for i in identities}  # no ':' in it
     for ident, pw in passwords.items():
         _write_private(password_file(d, ident), pw + "\n")
