@@ -26,7 +26,15 @@ from shared.messages import (
     SimJointsCommand,
     StopRequest,
 )
-from tests.system_harness import Collector, Stack, stack, wait_for
+from tests.system_harness import (
+    Collector,
+    Stack,
+    assert_run_done,
+    run_end,
+    stack,
+    start_run,
+    wait_for,
+)
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime, pytest.mark.xdist_group("realtime")]
 
@@ -207,9 +215,21 @@ def test_malformed_messages_stop_and_pose_loss() -> None:
             )
             assert dt_cmd <= MARGIN * POSE_STALE_DEADLINE
             assert dt_cmd >= 0.045, "stopped before the 50 ms pose timeout: not the timer?"
+            _restarted_and_a_new_run_succeeds(st, status, "tracker_bridge")
         finally:
             for c in (status, joints, state, poses):
                 c.close()
+
+
+def _restarted_and_a_new_run_succeeds(st: Stack, status: Collector, name: str) -> None:
+    """The killed service started again: seen by liveliness, and a new run reaches done."""
+    since = time.monotonic()
+    st.launcher.restart(name)
+    assert st.alive(name), f"{name} not seen again"
+    run_id = start_run(st.session, st.keys, status, ahead=0.2, since=since)
+    run_end(status, run_id, 60)
+    assert_run_done(st, status.snapshot(), run_id)
+    print(f"{name} restarted: seen again, and a new run succeeded")
 
 
 def test_follower_killed_servo_watchdog_stops_tracks() -> None:
@@ -239,6 +259,7 @@ def test_follower_killed_servo_watchdog_stops_tracks() -> None:
             )
             assert 0.095 <= dt_cmd <= MARGIN * WATCHDOG_DEADLINE
             assert st.alive("servo_driver") and st.alive("sim")
+            _restarted_and_a_new_run_succeeds(st, status, "follower")
         finally:
             for c in (status, joints, state, commands):
                 c.close()
