@@ -119,6 +119,40 @@ def ground_intervals(
 def vertical_first_contact(
     grid: Grid, pivots: FloatArray, direction: FloatArray, length: float, eps_u: float
 ) -> FloatArray:
+    """The elevation of first contact (see ``vertical_first_contact_numpy``, the vectorised
+    reference, for the definition): a compiled walk over each pivot's cells
+    (``shared.contact_kernels.vertical_candidates_kernel``) keeps the few cells whose angle
+    is within 1e-9 rad of the largest, and numpy's arctan2 / arccos, the reference's own,
+    take the largest of those, so the result is the reference's to the last bit."""
+    from shared.contact_kernels import VERTICAL_SLOTS, vertical_candidates_kernel
+
+    p = _points(pivots)
+    n = p.shape[0]
+    if n == 0:
+        return np.zeros(0)
+    d = _owned(np.asarray(direction, np.float64).reshape(-1, 2), (n, 2))
+    n_lines = int(np.ceil(float(length) / grid.resolution)) + 2
+    kind = np.empty((n, VERTICAL_SLOTS), np.int8)
+    ys = np.empty((n, VERTICAL_SLOTS))
+    xs = np.empty((n, VERTICAL_SLOTS))
+    overflow = np.empty(n, bool)
+    vertical_candidates_kernel(
+        *_grid_args(grid), p, d, float(eps_u), float(length), n_lines, kind, ys, xs, overflow
+    )
+    vals = np.full((n, VERTICAL_SLOTS), -np.inf)
+    k1, k2 = kind == 1, kind == 2
+    vals[k1] = np.arctan2(ys[k1], xs[k1])
+    vals[k2] = np.arccos(xs[k2])
+    vals[kind == 3] = 0.0
+    out = np.asarray(vals.max(axis=1, initial=-np.inf), dtype=np.float64)
+    if overflow.any():
+        out[overflow] = vertical_first_contact_numpy(grid, p[overflow], d[overflow], length, eps_u)
+    return out
+
+
+def vertical_first_contact_numpy(
+    grid: Grid, pivots: FloatArray, direction: FloatArray, length: float, eps_u: float
+) -> FloatArray:
     """Elevation of first contact of a segment lowered from above in a vertical plane.
 
     pivots: (N, 3) world points P; direction: (2,) or (N, 2) unit horizontal vector of the
@@ -608,6 +642,7 @@ def warm_up() -> float:
     segment_gaps(g, p, p + x, 0.005)
     segments_clear(g, p, p + x, 0.005, 0.002)
     tilted_first_contact(g, p, x, z, 0.02, np.array([-1.0]), np.array([1.0]))
+    vertical_first_contact(g, p, np.array([1.0, 0.0]), 0.02, 0.01)
     roll_first_contact(g, p, x, y, 0.02, 0.02, np.array([1.0]), 0.01)
     from shared.stability_kernels import group_max_kernel, margins_kernel
 

@@ -794,3 +794,140 @@ def roll_first_contact_kernel(
                         else:
                             best = max(best, e_hi)
         out[i] = best
+
+
+VERTICAL_SLOTS = 8  # candidates kept per pivot by ``vertical_candidates_kernel``
+_VERTICAL_NEAR = 1.0e-9  # radians: candidates this near the largest angle are kept
+
+
+@njit(cache=True, inline="always")
+def _keep_candidate(
+    kind: np.ndarray,
+    ys: np.ndarray,
+    xs: np.ndarray,
+    i: int,
+    count: int,
+    best: float,
+    k: int,
+    y: float,
+    x: float,
+) -> int:
+    """Store candidate (k, y, x) of pivot i in its next slot (unless already stored),
+    dropping first the stored ones that are no longer within _VERTICAL_NEAR of ``best``;
+    -1 when the slots are full."""
+    for s in range(count):
+        if kind[i, s] == k and ys[i, s] == y and xs[i, s] == x:
+            return count
+    if count == kind.shape[1]:
+        kept = 0
+        for s in range(count):
+            if kind[i, s] == 1:
+                ang = math.atan2(ys[i, s], xs[i, s])
+            elif kind[i, s] == 3:
+                ang = 0.0
+            else:
+                ang = math.acos(xs[i, s])
+            if ang >= best - _VERTICAL_NEAR:
+                kind[i, kept], ys[i, kept], xs[i, kept] = kind[i, s], ys[i, s], xs[i, s]
+                kept += 1
+        for s in range(kept, count):
+            kind[i, s] = 0
+        count = kept
+        if count == kind.shape[1]:
+            return -1
+    kind[i, count], ys[i, count], xs[i, count] = k, y, x
+    return count + 1
+
+
+@njit(cache=True, nogil=True)
+def vertical_candidates_kernel(
+    d: np.ndarray,
+    h: float,
+    ox: float,
+    oy: float,
+    p: np.ndarray,
+    direction: np.ndarray,
+    t_lo: float,
+    length: float,
+    n_lines: int,
+    kind: np.ndarray,
+    ys: np.ndarray,
+    xs: np.ndarray,
+    overflow: np.ndarray,
+) -> None:
+    """The cells of ``shared.contact.vertical_first_contact_numpy`` walked in order, each
+    giving, by the reference's floating-point operations, a candidate elevation: arctan2(y, x)
+    (kind 1), arccos(x) (kind 2) or arctan2(0, x > 0) = 0 exactly (kind 3, stored once:
+    level ground gives it for every cell). Only the candidates within _VERTICAL_NEAR of the largest
+    (by the C library's atan2 and acos) are kept: numpy's own arctan2 and arccos, which may
+    differ from the C library's in the last bit, then decide between them
+    (``shared.contact.vertical_first_contact``), so that the result is the reference's.
+
+    p: (N, 3) pivots, direction: (N, 2) unit vectors, the ground track (t_lo, length];
+    ``n_lines`` crossings per axis, as the reference has them. Writes kind (N, S) (0 = empty
+    slot), ys (N, S), xs (N, S) and overflow (N,): more than S candidates near the largest
+    (the caller uses the reference for those pivots)."""
+    n = p.shape[0]
+    ll = length * length
+    for i in range(n):
+        for s in range(kind.shape[1]):
+            kind[i, s] = 0
+        overflow[i] = False
+        px, py, pz = p[i, 0], p[i, 1], p[i, 2]
+        dx, dy = direction[i, 0], direction[i, 1]
+        cx0, sx, cmx = _first_crossing(px, dx, ox, h)
+        cy0, sy, cmy = _first_crossing(py, dy, oy, h)
+        kx, ky = 0, 0
+        tx = _crossing(cx0, sx, cmx, kx, px, ox, h) if n_lines > 0 else np.inf
+        ty = _crossing(cy0, sy, cmy, ky, py, oy, h) if n_lines > 0 else np.inf
+        # the sorted, clipped crossings of the reference: t_lo, the crossings, then t_hi
+        t_prev = t_lo
+        done = False
+        count = 0
+        best = -np.inf
+        while not done:
+            if tx <= ty:
+                t_next = tx
+                kx += 1
+                tx = _crossing(cx0, sx, cmx, kx, px, ox, h) if kx < n_lines else np.inf
+            else:
+                t_next = ty
+                ky += 1
+                ty = _crossing(cy0, sy, cmy, ky, py, oy, h) if ky < n_lines else np.inf
+            if t_next >= length or t_next == np.inf:
+                t_next = length
+                done = True
+            if t_next < t_lo:
+                t_next = t_lo
+            t_in, t_out = t_prev, t_next
+            t_prev = t_next
+            if not t_out > t_in + 1e-12:
+                continue
+            mid = 0.5 * (t_in + t_out)
+            col = int(np.rint((px + mid * dx - ox) / h))
+            row = int(np.rint((py + mid * dy - oy) / h))
+            delta = _lookup(d, row, col) - pz
+            reach = t_in * t_in + delta * delta <= ll
+            if delta >= 0:
+                if reach and delta == 0.0 and t_in > 0.0:
+                    k, y, x = 3, 0.0, 0.0  # level ground: exactly 0 (any arctan2)
+                    ang = 0.0
+                elif reach:
+                    k, y, x = 1, delta, t_in
+                    ang = math.atan2(y, x)
+                else:
+                    k, y, x = 2, 0.0, min(max(t_in / length, -1.0), 1.0)
+                    ang = math.acos(x)
+            elif reach:
+                u_star = min(t_out, math.sqrt(max(ll - delta * delta, 0.0)))
+                k, y, x = 1, delta, u_star
+                ang = math.atan2(y, x)
+            else:
+                continue
+            if ang < best - _VERTICAL_NEAR:
+                continue
+            best = max(best, ang)
+            count = _keep_candidate(kind, ys, xs, i, count, best, k, y, x)
+            if count < 0:
+                overflow[i] = True
+                break

@@ -22,11 +22,14 @@ from shared.contact import (
     segments_clear,
     tilted_first_contact,
     tilted_first_contact_numpy,
+    vertical_first_contact,
+    vertical_first_contact_numpy,
 )
 from shared.contact_kernels import (
     roll_first_contact_kernel,
     segments_clear_kernel,
     tilted_first_contact_kernel,
+    vertical_candidates_kernel,
 )
 from shared.kinematics import rotation
 
@@ -322,3 +325,83 @@ def test_segments_clear_equals_segment_gaps(seed: int, block: int) -> None:
         *_grid_args(g), g.blocks(block) - 0.01, block, True, _points(a), _points(b), eps, tol, low
     )
     assert not np.array_equal(low, got)
+
+
+@pytest.mark.parametrize("seed", range(8))
+@pytest.mark.parametrize("slots", [0, 1, 8])
+def test_vertical_first_contact_equals_numpy_bit_for_bit(
+    seed: int, slots: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``vertical_first_contact`` (the compiled walk, numpy's arctan2 and arccos on its kept
+    candidates) against ``vertical_first_contact_numpy`` exactly: random and stepped terrains
+    with holes, map edges, axis-aligned planes, pivots on cell boundaries, above everything
+    and below the ground. With fewer slots the kernel drops and overflows candidates (0
+    slots: every pivot with a candidate goes to the reference), the answers must not
+    change."""
+    import shared.contact_kernels as ck
+
+    monkeypatch.setattr(ck, "VERTICAL_SLOTS", slots)
+    rng = np.random.default_rng(900 + seed)
+    g = _grid(rng, stepped=seed % 2 == 0)
+    h = g.resolution
+    rows, cols = g.d.shape
+    n = 300
+    p = np.column_stack(
+        [rng.uniform(-0.02, cols * h, n), rng.uniform(-0.02, rows * h, n), rng.uniform(0, 0.15, n)]
+    )
+    ang = rng.uniform(0, 2 * math.pi, n)
+    ang[:40] = rng.choice([0.0, 0.5 * math.pi, math.pi, -0.5 * math.pi], 40)  # along the grid
+    d = np.column_stack([np.cos(ang), np.sin(ang)])
+    cells = np.rint((p[40:80, 0] - g.origin[0]) / h)
+    p[40:80, 0] = g.origin[0] + (cells + 0.5) * h  # on a cell boundary
+    p[80:100, 2] = 1.0  # above everything within reach: nothing constrains
+    p[100:120, 2] = -0.2  # below the ground: the whole reach blocked
+    for length in (0.135, 0.145, 0.28):
+        ref = vertical_first_contact_numpy(g, p, d, length, h)
+        got = vertical_first_contact(g, p, d, length, h)
+        assert np.array_equal(ref, got)
+        one = vertical_first_contact(g, p, d[7], length, h)  # one direction for all
+        assert np.array_equal(vertical_first_contact_numpy(g, p, d[7], length, h), one)
+        assert np.unique(got).size > 50  # not one answer for all
+    clean = Grid(np.zeros((200, 200)), h, (0.0, 0.0))
+    mid = np.column_stack([np.full(20, 100 * h), np.full(20, 100 * h), p[80:100, 2]])
+    high = vertical_first_contact(clean, mid, d[80:100], 0.135, h)
+    assert (high == -np.inf).all()  # nothing within reach
+
+
+def test_vertical_candidates_kernel_keeps_the_largest() -> None:
+    """On flat ground below the pivot every cell of the reach is a candidate: with one slot
+    the kernel keeps only the largest (the last cell before the rim), and the answer still
+    equals the reference's."""
+    g = Grid(np.zeros((40, 80)), 0.005, (0.0, 0.0))
+    p = np.array([[0.05, 0.1, 0.05]])
+    d = np.array([[1.0, 0.0]])
+    kind = np.empty((1, 1), np.int8)
+    ys, xs = np.empty((1, 1)), np.empty((1, 1))
+    overflow = np.empty(1, bool)
+    n_lines = int(np.ceil(0.135 / 0.005)) + 2
+    vertical_candidates_kernel(
+        *_grid_args(g), _points(p), d.copy(), 0.005, 0.135, n_lines, kind, ys, xs, overflow
+    )
+    assert not overflow[0] and kind[0, 0] == 1
+    want = vertical_first_contact_numpy(g, p, d, 0.135, 0.005)[0]
+    assert math.atan2(ys[0, 0], xs[0, 0]) == pytest.approx(want, abs=1e-15)
+    assert want > -math.pi / 2 and want < 0
+
+
+def test_vertical_candidates_kernel_level_ground_is_one_candidate() -> None:
+    """A pivot on level ground: every cell gives the angle 0 (arctan2(0, t)), kept once, so
+    two slots never overflow, and the answer is the reference's 0."""
+    g = Grid(np.full((40, 80), 0.02), 0.005, (0.0, 0.0))
+    p = _points(np.array([[0.05, 0.1, 0.02], [0.0525, 0.0525, 0.02]]))
+    d = np.array([[1.0, 0.0], [math.sqrt(0.5), math.sqrt(0.5)]])
+    kind = np.empty((2, 2), np.int8)
+    ys, xs = np.empty((2, 2)), np.empty((2, 2))
+    overflow = np.empty(2, bool)
+    n_lines = int(np.ceil(0.135 / 0.005)) + 2
+    vertical_candidates_kernel(*_grid_args(g), p, d, 0.005, 0.135, n_lines, kind, ys, xs, overflow)
+    assert not overflow.any()
+    assert (kind[:, 0] == 3).all() and (kind[:, 1] == 0).all()
+    ref = vertical_first_contact_numpy(g, p, d, 0.135, 0.005)
+    assert np.array_equal(ref, np.zeros(2))
+    assert np.array_equal(vertical_first_contact(g, p, d, 0.135, 0.005), ref)
