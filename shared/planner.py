@@ -570,32 +570,20 @@ class Planner:
         opt = np.stack(options, axis=2)  # (C0, 4, V)
         opt_ok = (opt >= c[:, :, None] - 1e-9) & (opt <= hi + 1e-9)
         opt_ok &= np.abs(opt - prev_f[:, :, None]) <= rate + 1e-9
-        variants = []
-        nv = opt.shape[2]
-        for vf in range(nv):
-            for vr in range(nv):
-                pick = np.array([vf, vf, vr, vr])
-                ang = opt[:, np.arange(4), pick]
-                ok = opt_ok[:, np.arange(4), pick].all(axis=1)
-                variants.append((ang, ok))
-        qs, ps, ms, fs = [], [], [], []
-        for ang, ok in variants:
-            q = poses[mi].copy()
-            q[:, fl] = ang
-            f = np.where(ok, 0, CODE["step_flipper"])
-            f = np.where(pose_bad[mi], CODE["flipper_above_limit"], f)
-            qs.append(q)
-            ps.append(pi)
-            ms.append(mi)
-            fs.append(f.astype(np.int16))
-        q, p_, m_, f_ = (np.concatenate(x) for x in (qs, ps, ms, fs))
+        ang, ok = _flipper_variants(opt, opt_ok)
+        nvar = ang.shape[0] // pi.size
+        p_, m_ = np.tile(pi, nvar), np.tile(mi, nvar)
+        f_ = np.where(ok, 0, CODE["step_flipper"])
+        f_ = np.where(pose_bad[m_], CODE["flipper_above_limit"], f_).astype(np.int16)
         # identical children (same pose and flippers from different parents): keep the one
         # whose parent has the lowest accumulated cost
         order = np.argsort(prev.total[p_], kind="stable")
-        key = np.column_stack([m_[order], np.round(q[order][:, fl], 9)])
+        key = np.column_stack([m_[order], np.round(ang[order], 9)])
         first, _ = _unique_rows(key)
         sel = order[np.sort(first)]
-        return q[sel], p_[sel], m_[sel], f_[sel]
+        q = poses[m_[sel]]
+        q[:, fl] = ang[sel]
+        return q, p_[sel], m_[sel], f_[sel]
 
     def _select(
         self,
@@ -837,6 +825,36 @@ def _unique_rows(key: FloatArray) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     inv = np.empty(n, np.intp)
     inv[order] = np.cumsum(new) - 1
     return order[new], inv
+
+
+def _flipper_variants(
+    opt: FloatArray, opt_ok: NDArray[np.bool_]
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Every combination of a front option and a rear option (both sides alike) of C
+    children: options ``opt`` (C, 4, V) of the flippers alpha_l, alpha_r, beta_l, beta_r and
+    whether each is allowed ``opt_ok`` (C, 4, V). Returns the flipper angles (V * V * C, 4)
+    and whether all four are allowed (V * V * C,), variant-major: variant (vf, vr) = vf V + vr
+    holds rows [(vf V + vr) C, (vf V + vr + 1) C)."""
+    nv = opt.shape[2]
+    vf = np.repeat(np.arange(nv), nv)
+    vr = np.tile(np.arange(nv), nv)
+    ang = np.concatenate([opt[:, :2, vf], opt[:, 2:, vr]], axis=1)  # (C, 4, V * V)
+    ok = np.concatenate([opt_ok[:, :2, vf], opt_ok[:, 2:, vr]], axis=1).all(axis=1)
+    return ang.transpose(2, 0, 1).reshape(-1, 4), ok.T.reshape(-1)
+
+
+def _flipper_variants_loop(
+    opt: FloatArray, opt_ok: NDArray[np.bool_]
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """``_flipper_variants`` one variant at a time: the reference the tests compare with."""
+    angs, oks = [], []
+    four = np.arange(4)
+    for vf in range(opt.shape[2]):
+        for vr in range(opt.shape[2]):
+            pick = np.array([vf, vf, vr, vr])
+            angs.append(opt[:, four, pick])
+            oks.append(opt_ok[:, four, pick].all(axis=1))
+    return np.concatenate(angs), np.concatenate(oks)
 
 
 def _tie_end(rank: NDArray[np.float64], stop: int) -> int:

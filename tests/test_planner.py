@@ -178,6 +178,27 @@ def test_unique_rows_equals_numpy_unique(seed: int) -> None:
         assert np.array_equal(got_inv, inv.reshape(-1))
 
 
+@pytest.mark.parametrize("n", [1, 7, 50])
+def test_flipper_variants_equal_the_loop(n: int) -> None:
+    """The children's flipper variants, built at once, are the per-variant loop's, in its
+    order: random options with repeated values and a random allowed mask."""
+    from shared.planner import _flipper_variants, _flipper_variants_loop
+
+    rng = np.random.default_rng(40 + n)
+    for nv in (1, 2, 6):
+        opt = np.round(rng.normal(0.0, 0.5, (n, 4, nv)), 1)
+        ok = rng.random((n, 4, nv)) < 0.8
+        ok[0] = True
+        if n > 1:
+            ok[-1, 3, -1] = False
+        ang, good = _flipper_variants(opt, ok)
+        ref_ang, ref_good = _flipper_variants_loop(opt, ok)
+        assert ang.shape == (nv * nv * n, 4)
+        assert np.array_equal(ang, ref_ang)
+        assert np.array_equal(good, ref_good)
+        assert good.any() and (n == 1 or not good.all())
+
+
 def test_sweep_ok_equals_sweep() -> None:
     """The planner's pruned sweep check gives the exact sweep's verdict: random transitions
     between configurations over a step (some sink into it, some leave the map)."""
