@@ -62,7 +62,8 @@ class Assessment:
 class PartEval:
     """One body part of U configurations: clearance (U,), failed check (U,), touching (U,),
     support function of its touching points over the checker's directions (U, K; -inf when
-    none), and the touching points themselves (U, P, 2) with their mask (U, P)."""
+    none; (U, 0) where it was not asked for), and the touching points themselves (U, P, 2)
+    with their mask (U, P)."""
 
     clearance: FloatArray
     fail: NDArray[np.int16]
@@ -99,8 +100,32 @@ class Checker:
     # ----------------------------------------------------------------------------------------
     def part(self, a: FloatArray, b: FloatArray, group: int = 1) -> PartEval:
         """Segments a -> b (U * group, 3), ``group`` consecutive segments forming one part."""
-        sg: SegmentGaps = segment_gaps(self.grid, a, b, self.cfg.eps)
-        u = a.shape[0] // group
+        return self._part_eval(segment_gaps(self.grid, a, b, self.cfg.eps), group)
+
+    def parts_of(
+        self, segments: list[tuple[FloatArray, FloatArray, int]], support: bool = True
+    ) -> list[PartEval]:
+        """``part`` of each (a, b, group) of ``segments``, the segments of all evaluated in
+        one ``segment_gaps`` call (each segment's result is its own: the same as apart);
+        without ``support``, the parts' support functions are left out ((U, 0))."""
+        a = np.concatenate([np.asarray(s[0], np.float64).reshape(-1, 3) for s in segments])
+        b = np.concatenate([np.asarray(s[1], np.float64).reshape(-1, 3) for s in segments])
+        sg = segment_gaps(self.grid, a, b, self.cfg.eps)
+        out = []
+        start = 0
+        for sa, _, group in segments:
+            stop = start + np.asarray(sa).reshape(-1, 3).shape[0]
+            sl = slice(start, stop)
+            part_sg = SegmentGaps(
+                sg.min_gap[sl], sg.unknown[sl], sg.outside[sl], sg.touch_xy[sl], sg.touch[sl]
+            )
+            out.append(self._part_eval(part_sg, group, support))
+            start = stop
+        return out
+
+    def _part_eval(self, sg: SegmentGaps, group: int, support: bool = True) -> PartEval:
+        """The part of U configurations from its segments' gaps (U * group segments)."""
+        u = sg.min_gap.shape[0] // group
         clear = sg.min_gap.reshape(u, group).min(axis=1)
         fail = np.zeros(u, np.int16)
         fail = np.where(clear < -self.cfg.tol, CODE["clearance"], fail)
@@ -112,7 +137,7 @@ class Checker:
             clear,
             fail.astype(np.int16),
             np.asarray(mask.any(axis=1)),
-            self._support(xy, mask),
+            self._support(xy, mask) if support else np.zeros((u, 0)),
             xy,
             mask,
         )
@@ -140,15 +165,24 @@ class Checker:
 
     def base_parts(self, sk: Skeleton) -> tuple[PartEval, PartEval, PartEval]:
         """Left track, right track and belly (flipper angles unused)."""
-        left = self.part(sk.l2, sk.l1)
-        right = self.part(sk.r2, sk.r1)
+        left, right, belly = self.parts_of(self.base_segments(sk))
+        return left, right, belly
+
+    def base_segments(self, sk: Skeleton) -> list[tuple[FloatArray, FloatArray, int]]:
+        """The (a, b, group) segments of the left track, the right track and the belly."""
         bb = self.belly_b[None, :, None]
         a = (sk.l2[:, None, :] + bb * (sk.r2 - sk.l2)[:, None, :]).reshape(-1, 3)
         b = (sk.l1[:, None, :] + bb * (sk.r1 - sk.l1)[:, None, :]).reshape(-1, 3)
-        return left, right, self.part(a, b, group=self.belly_b.size)
+        return [(sk.l2, sk.l1, 1), (sk.r2, sk.r1, 1), (a, b, self.belly_b.size)]
 
     def flipper_part(self, sk: Skeleton, which: int, angle: FloatArray) -> PartEval:
         """Flipper ``which`` (0 alpha_l, 1 alpha_r, 2 beta_l, 3 beta_r) at ``angle`` (U,)."""
+        return self.part(*self.flipper_segment(sk, which, angle))
+
+    def flipper_segment(
+        self, sk: Skeleton, which: int, angle: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Pivot and tip (U, 3) of flipper ``which`` at ``angle`` (U,)."""
         g = self.robot.geometry
         c, s_ = np.cos(angle)[:, None], np.sin(angle)[:, None]
         if which < 2:
@@ -157,15 +191,18 @@ class Checker:
         else:
             piv = sk.l2 if which == 2 else sk.r2
             tip = piv + g.rear_flipper_length * (-c * sk.x_b + s_ * sk.z_b)
-        return self.part(piv, tip)
+        return piv, tip
 
-    def parts(self, q: FloatArray) -> list[PartEval]:
+    def parts(self, q: FloatArray, support: bool = True) -> list[PartEval]:
         """All seven parts of configurations q: left, right track, belly, then the flippers
-        alpha_l, alpha_r, beta_l, beta_r."""
+        alpha_l, alpha_r, beta_l, beta_r (without their support functions unless
+        ``support``: the stability margins use the touching points themselves)."""
         sk = skeleton(q, self.robot)
-        out = list(self.base_parts(sk))
-        out += [self.flipper_part(sk, j, q[:, col]) for j, col in enumerate(FLIPPERS)]
-        return out
+        segs = self.base_segments(sk)
+        for j, col in enumerate(FLIPPERS):
+            piv, tip = self.flipper_segment(sk, j, q[:, col])
+            segs.append((piv, tip, 1))
+        return self.parts_of(segs, support)
 
     # ----------------------------------------------------------------------------------------
     def ranges(self, q: FloatArray) -> NDArray[np.int16]:
@@ -187,7 +224,7 @@ class Checker:
         out_f = np.zeros(q.shape[0], np.int16)
         for a in range(0, q.shape[0], _CHUNK):
             sl = slice(a, a + _CHUNK)
-            ps = self.parts(q[sl])
+            ps = self.parts(q[sl], support=False)
             out_c[sl] = np.min([p.clearance for p in ps], axis=0)
             out_f[sl] = first_failure([p.fail for p in ps])
         return out_c, out_f
@@ -202,7 +239,7 @@ class Checker:
         margin = np.empty(n)
         for a in range(0, n, _CHUNK):
             sl = slice(a, a + _CHUNK)
-            ps = self.parts(q[sl])
+            ps = self.parts(q[sl], support=False)
             left, right, _, lf, rf, lr, rr = ps
             f = first_failure([p.fail for p in ps])
             sl_ = left.touch | lf.touch | lr.touch
@@ -355,7 +392,7 @@ def margins_from_parts_numpy(parts: list[PartEval], cog: FloatArray) -> FloatArr
 
 def exact_margins(ck: Checker, q: FloatArray) -> FloatArray:
     """Exact stability margins (N,) of configurations q (N, NQ)."""
-    return margins_from_parts(ck.parts(q), cog_xy(ck, q))
+    return margins_from_parts(ck.parts(q, support=False), cog_xy(ck, q))
 
 
 def exact_margin(points_xy: FloatArray, c: FloatArray) -> float:

@@ -61,6 +61,23 @@ class Skeleton:
     y_b: FloatArray
     z_b: FloatArray
 
+    def take(self, idx: NDArray[np.intp] | NDArray[np.bool_]) -> Skeleton:
+        """The skeletons of the configurations ``idx`` (indices or a mask over the first
+        axis): what ``skeleton`` of those configurations gives (it is element by element)."""
+        return Skeleton(
+            self.l2[idx],
+            self.r2[idx],
+            self.l1[idx],
+            self.r1[idx],
+            self.l0[idx],
+            self.r0[idx],
+            self.l3[idx],
+            self.r3[idx],
+            self.x_b[idx],
+            self.y_b[idx],
+            self.z_b[idx],
+        )
+
 
 def skeleton(q: FloatArray, robot: RobotModel) -> Skeleton:
     """Skeleton points S_s0..S_s3 of configurations ``q`` (..., NQ)."""

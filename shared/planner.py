@@ -44,8 +44,8 @@ from shared.kinematics import (
     PITCH,
     ROLL,
     YAW,
+    Skeleton,
     origin_from_reference,
-    rotation,
     skeleton,
 )
 from shared.planner_config import PlannerConfig
@@ -229,12 +229,14 @@ class Planner:
         """Check the bases of rolled poses, place their flippers cheapest pose first and add
         the best children to ``sel``. Returns the deepest failure seen and the child count."""
         worst = 0
-        base = self.checker.base_parts(skeleton(poses, self.robot))
+        sk = skeleton(poses, self.robot)  # flipper-independent parts only are used below
+        base = self.checker.base_parts(sk)
         bfail = first_failure([p.fail for p in base])
         if (bfail != 0).any():
             worst = int(bfail.max())
             keep = bfail == 0
             poses = poses[keep]
+            sk = sk.take(keep)
             base = (base[0].subset(keep), base[1].subset(keep), base[2].subset(keep))
         if poses.shape[0] == 0:
             return worst, 0
@@ -257,12 +259,13 @@ class Planner:
             start, size = stop, 2 * size
             sub = poses[idx]
             sub_base = (base[0].subset(idx), base[1].subset(idx), base[2].subset(idx))
-            contacts, blocked = self._flipper_contacts(sub)
+            sub_sk = sk.take(idx)
+            contacts, blocked = self._flipper_contacts(sub, sub_sk)
             children, parent, pose_of, tfail = self._children(sub, contacts, blocked, prev)
             if children.shape[0] == 0:
                 worst = max(worst, int(tfail.max()) if tfail.size else 0)
                 continue
-            a = self._assess_children(sub, sub_base, children, pose_of, tfail)
+            a = self._assess_children(sub, sub_sk, sub_base, children, pose_of, tfail)
             n_children += children.shape[0]
             good = np.nonzero(a.fail == 0)[0]
             if good.size == 0:
@@ -274,12 +277,14 @@ class Planner:
     def _assess_children(
         self,
         poses: FloatArray,
+        sk: Skeleton,
         base: tuple[PartEval, PartEval, PartEval],
         children: FloatArray,
         pose_of: NDArray[np.intp],
         tfail: NDArray[np.int16],
     ) -> Assessment:
-        """Every configuration check of the children, from per-pose and per-flipper parts."""
+        """Every configuration check of the children, from per-pose and per-flipper parts
+        (``sk``: the poses' skeletons, of which the flipper-independent points are used)."""
         ck = self.checker
         left, right, belly = base
         clear = np.minimum(np.minimum(left.clearance, right.clearance), belly.clearance)[pose_of]
@@ -287,12 +292,16 @@ class Planner:
         sup_r = right.touch[pose_of].copy()
         sf = np.maximum(np.maximum(left.support, right.support), belly.support)[pose_of]
         ffail = np.zeros(children.shape[0], np.int16)
+        # each flipper's distinct (pose, angle): their segments evaluated in one call
+        invs, segs = [], []
         for j, col in enumerate(FLIPPERS):
             key = np.column_stack([pose_of, np.round(children[:, col], 9)])
             first_k, inv = _unique_rows(key)
             uk = key[first_k]
-            sk = skeleton(poses[uk[:, 0].astype(np.intp)], self.robot)
-            part = ck.flipper_part(sk, j, uk[:, 1])
+            piv, tip = ck.flipper_segment(sk.take(uk[:, 0].astype(np.intp)), j, uk[:, 1])
+            invs.append(inv)
+            segs.append((piv, tip, 1))
+        for j, (part, inv) in enumerate(zip(ck.parts_of(segs), invs, strict=True)):
             clear = np.minimum(clear, part.clearance[inv])
             ffail = np.where(ffail == 0, part.fail[inv], ffail).astype(np.int16)
             if j in (0, 2):
@@ -480,17 +489,17 @@ class Planner:
         q[:, YAW], q[:, PITCH], q[:, ROLL] = yaw, pitch, roll
         return q, fail
 
-    def _flipper_contacts(self, poses: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]]:
+    def _flipper_contacts(
+        self, poses: FloatArray, sk: Skeleton
+    ) -> tuple[FloatArray, NDArray[np.bool_]]:
         """First-contact flipper angles (M, 4) in the order alpha_l, alpha_r, beta_l, beta_r,
         at their lower limit where nothing is touched; ``blocked`` (M, 4) where the flipper
-        touches already at its upper limit."""
+        touches already at its upper limit. ``sk``: the poses' skeletons (the pivots and the
+        body axes are used: they do not depend on the flipper angles)."""
         g, lim = self.robot.geometry, self.robot.limits
         m = poses.shape[0]
-        q = poses.copy()
-        q[:, list(FLIPPERS)] = 0.0
-        sk = skeleton(q, self.robot)
-        rot = rotation(q[:, YAW], q[:, PITCH], q[:, ROLL])
-        xb, zb = rot[:, :, 0], rot[:, :, 2]
+        q = poses
+        xb, zb = sk.x_b, sk.z_b
         out = np.empty((m, 4))
         flat = np.abs(q[:, ROLL]) < 1e-12
         heading = np.column_stack([np.cos(q[:, YAW]), np.sin(q[:, YAW])])

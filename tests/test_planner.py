@@ -199,6 +199,57 @@ def test_flipper_variants_equal_the_loop(n: int) -> None:
         assert good.any() and (n == 1 or not good.all())
 
 
+def test_parts_in_one_call_equal_parts_apart() -> None:
+    """The checker's parts of configurations, all segments in one ``segment_gaps`` call, are
+    each part evaluated on its own, bit for bit (over a step, some configurations in it, some
+    off the map); and the skeletons of a subset, taken, are the subset's skeletons."""
+    from shared.checks import Checker
+    from shared.contact import Grid
+    from shared.kinematics import FLIPPERS, skeleton
+
+    robot = _robot()
+    emap = load_map("step:angle=20", (0.0, 0.0), (1.5, 0.0))
+    inflated = inflate_map(emap, robot.geometry.wheel_radius)
+    grid = Grid(np.asarray(inflated.heights), inflated.resolution, inflated.origin)
+    ck = Checker(grid, robot, PlannerConfig())
+    rng = np.random.default_rng(12)
+    n = 200
+    q = np.zeros((n, 10))
+    q[:, 0] = rng.uniform(-0.1, 1.6, n)
+    q[:, 1] = rng.uniform(-0.1, 0.1, n)
+    q[:, 2] = rng.uniform(0.0, 0.25, n)
+    q[:, 3] = rng.uniform(-0.3, 0.3, n)
+    q[:, 4] = rng.uniform(-0.5, 0.5, n)
+    q[:, 5] = rng.uniform(-0.2, 0.2, n)
+    q[:, 6:] = rng.uniform(-1.5, 1.0, (n, 4))
+    sk = skeleton(q, robot)
+    bb = ck.belly_b[None, :, None]
+    belly_a = (sk.l2[:, None, :] + bb * (sk.r2 - sk.l2)[:, None, :]).reshape(-1, 3)
+    belly_b = (sk.l1[:, None, :] + bb * (sk.r1 - sk.l1)[:, None, :]).reshape(-1, 3)
+    ref = [
+        ck.part(sk.l2, sk.l1),
+        ck.part(sk.r2, sk.r1),
+        ck.part(belly_a, belly_b, group=ck.belly_b.size),
+    ]
+    ref += [ck.flipper_part(sk, j, q[:, col]) for j, col in enumerate(FLIPPERS)]
+    got = ck.parts(q)
+    assert len(got) == 7
+    for r, g in zip(ref, got, strict=True):
+        for name in ("clearance", "fail", "touch", "support", "touch_xy", "touch_mask"):
+            assert np.array_equal(getattr(r, name), getattr(g, name)), name
+    for r, g in zip(ref, ck.parts(q, support=False), strict=True):
+        for name in ("clearance", "fail", "touch", "touch_xy", "touch_mask"):
+            assert np.array_equal(getattr(r, name), getattr(g, name)), name
+        assert g.support.shape == (n, 0)
+    fails = np.concatenate([p.fail for p in got])
+    touch = np.concatenate([p.touch for p in got])
+    assert (fails == 0).any() and (fails != 0).any() and touch.any() and not touch.all()
+    idx = rng.integers(0, n, 57)
+    taken, direct = sk.take(idx), skeleton(q[idx], robot)
+    for name in ("l2", "r2", "l1", "r1", "l0", "r0", "l3", "r3", "x_b", "y_b", "z_b"):
+        assert np.array_equal(getattr(taken, name), getattr(direct, name)), name
+
+
 def test_sweep_ok_equals_sweep() -> None:
     """The planner's pruned sweep check gives the exact sweep's verdict: random transitions
     between configurations over a step (some sink into it, some leave the map)."""
