@@ -126,17 +126,24 @@ class Checker:
     def _part_eval(self, sg: SegmentGaps, group: int, support: bool = True) -> PartEval:
         """The part of U configurations from its segments' gaps (U * group segments)."""
         u = sg.min_gap.shape[0] // group
-        clear = sg.min_gap.reshape(u, group).min(axis=1)
-        fail = np.zeros(u, np.int16)
-        fail = np.where(clear < -self.cfg.tol, CODE["clearance"], fail)
-        fail = np.where(sg.unknown.reshape(u, group).any(axis=1), CODE["unknown_cell"], fail)
-        fail = np.where(sg.outside.reshape(u, group).any(axis=1), CODE["outside_map"], fail)
         xy = sg.touch_xy.reshape(u, -1, 2)
         mask = sg.touch.reshape(u, -1)
+        if group == 1:  # one segment per part: its own values
+            clear, unknown, outside = sg.min_gap, sg.unknown, sg.outside
+            touch = sg.touch[:, 0] | sg.touch[:, 1]
+        else:
+            clear = sg.min_gap.reshape(u, group).min(axis=1)
+            unknown = np.asarray(sg.unknown.reshape(u, group).any(axis=1))
+            outside = np.asarray(sg.outside.reshape(u, group).any(axis=1))
+            touch = np.asarray(mask.any(axis=1))
+        fail = np.zeros(u, np.int16)
+        fail = np.where(clear < -self.cfg.tol, CODE["clearance"], fail)
+        fail = np.where(unknown, CODE["unknown_cell"], fail)
+        fail = np.where(outside, CODE["outside_map"], fail)
         return PartEval(
             clear,
             fail.astype(np.int16),
-            np.asarray(mask.any(axis=1)),
+            np.asarray(touch),
             self._support(xy, mask) if support else np.zeros((u, 0)),
             xy,
             mask,

@@ -265,7 +265,7 @@ class Planner:
             if children.shape[0] == 0:
                 worst = max(worst, int(tfail.max()) if tfail.size else 0)
                 continue
-            a = self._assess_children(sub, sub_sk, sub_base, children, pose_of, tfail)
+            a = self._assess_children(sub, sub_sk, pcost[idx], sub_base, children, pose_of, tfail)
             n_children += children.shape[0]
             good = np.nonzero(a.fail == 0)[0]
             if good.size == 0:
@@ -278,13 +278,15 @@ class Planner:
         self,
         poses: FloatArray,
         sk: Skeleton,
+        pose_cost: FloatArray,
         base: tuple[PartEval, PartEval, PartEval],
         children: FloatArray,
         pose_of: NDArray[np.intp],
         tfail: NDArray[np.int16],
     ) -> Assessment:
         """Every configuration check of the children, from per-pose and per-flipper parts
-        (``sk``: the poses' skeletons, of which the flipper-independent points are used)."""
+        (``sk``: the poses' skeletons, of which the flipper-independent points are used;
+        ``pose_cost``: the poses' ``Checker.cost``)."""
         ck = self.checker
         left, right, belly = base
         clear = np.minimum(np.minimum(left.clearance, right.clearance), belly.clearance)[pose_of]
@@ -318,7 +320,7 @@ class Planner:
         fail = np.where(
             (fail == 0) & (margin < self.cfg.min_stability_margin), CODE["stability"], fail
         ).astype(np.int16)
-        cost = ck.cost(poses)[pose_of]
+        cost = pose_cost[pose_of]
         return Assessment(fail, clear, sup_l, sup_r, margin, cost)
 
     def _pose_candidates(
@@ -331,6 +333,17 @@ class Planner:
         fails: list[NDArray[np.int16]] = []
         left = np.array([-ctx.d[1], ctx.d[0]])
         centre = ctx.start + s * ctx.d
+        ref = skeleton(prev.q, self.robot) if prev is not None else None
+        prev_p = np.unique(np.round(prev.q[:, PITCH], 4)) if prev is not None else None
+        near_prev = np.zeros(0)  # the pitches near the previous ones, for every height
+        if prev_p is not None:
+            offs = np.asarray(cfg.pitch_offsets)
+            near_prev = np.concatenate(
+                [
+                    (prev_p[:, None] + offs[None, :]).ravel(),
+                    (prev_p[:, None] - offs[None, :]).ravel(),
+                ]
+            )
         for side in (1, -1):
             ph = centre + side * 0.5 * g.track_separation * left
             d_p = float(self.grid.at(np.array(ph[0]), np.array(ph[1])))
@@ -341,8 +354,7 @@ class Planner:
                 )
                 continue
             zs = [d_p + k * cfg.height_step for k in range(cfg.height_samples)]
-            if prev is not None:
-                ref = skeleton(prev.q, self.robot)
+            if ref is not None:
                 zr = (ref.l2 if side == 1 else ref.r2)[:, 2]
                 zs.extend((zr[:, None] + np.asarray(cfg.height_offsets)[None, :]).ravel())
             z = _dedup(np.asarray(zs), _HEIGHT_QUANTUM)
@@ -354,20 +366,12 @@ class Planner:
             g2 = vertical_first_contact(
                 self.grid, piv, ctx.d, g.base_length + g.front_flipper_length, self.eps_u
             )
-            prev_p = np.unique(np.round(prev.q[:, PITCH], 4)) if prev is not None else None
             zz: list[float] = []
             pp: list[float] = []
             for i in range(z.size):
                 cands = self._pitch_candidates(float(g1[i]), float(g2[i]), z[i] <= d_p + cfg.eps)
                 if prev_p is not None:
-                    offs = np.asarray(cfg.pitch_offsets)
-                    cands = np.concatenate(
-                        [
-                            cands,
-                            (prev_p[:, None] + offs[None, :]).ravel(),
-                            (prev_p[:, None] - offs[None, :]).ravel(),
-                        ]
-                    )
+                    cands = np.concatenate([cands, near_prev])
                 cands = _dedup(cands, _PITCH_QUANTUM)
                 cands = cands[(cands >= lim.pitch_min) & (cands <= lim.pitch_max)]
                 zz.extend([float(z[i])] * cands.size)

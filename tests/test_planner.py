@@ -9,7 +9,8 @@ from functools import cache
 import numpy as np
 import pytest
 
-from shared.checks import CHECKS
+from shared.checks import CHECKS, Checker, PartEval
+from shared.contact import Grid, segment_gaps
 from shared.elevation import ElevationMap
 from shared.inflation import inflate_map
 from shared.kinematics import ALPHA_L, ALPHA_R, BETA_L, BETA_R, OY, PITCH, ROLL
@@ -199,12 +200,29 @@ def test_flipper_variants_equal_the_loop(n: int) -> None:
         assert good.any() and (n == 1 or not good.all())
 
 
+def _part_reference(ck: Checker, a: np.ndarray, b: np.ndarray, group: int) -> PartEval:
+    """A part evaluated the general way (every reduction over the part's group of segments,
+    numpy's support function): what ``Checker.part`` must give."""
+    sg = segment_gaps(ck.grid, a, b, ck.cfg.eps)
+    u = a.shape[0] // group
+    clear = sg.min_gap.reshape(u, group).min(axis=1)
+    fail = np.zeros(u, np.int16)
+    fail = np.where(clear < -ck.cfg.tol, CHECKS.index("clearance") + 1, fail)
+    fail = np.where(
+        sg.unknown.reshape(u, group).any(axis=1), CHECKS.index("unknown_cell") + 1, fail
+    )
+    fail = np.where(sg.outside.reshape(u, group).any(axis=1), CHECKS.index("outside_map") + 1, fail)
+    xy = sg.touch_xy.reshape(u, -1, 2)
+    mask = sg.touch.reshape(u, -1)
+    return PartEval(
+        clear, fail.astype(np.int16), mask.any(axis=1), ck._support_numpy(xy, mask), xy, mask
+    )
+
+
 def test_parts_in_one_call_equal_parts_apart() -> None:
     """The checker's parts of configurations, all segments in one ``segment_gaps`` call, are
     each part evaluated on its own, bit for bit (over a step, some configurations in it, some
-    off the map); and the skeletons of a subset, taken, are the subset's skeletons."""
-    from shared.checks import Checker
-    from shared.contact import Grid
+    off the map); and the skeletons and costs of a subset, taken, are the subset's."""
     from shared.kinematics import FLIPPERS, skeleton
 
     robot = _robot()
@@ -226,17 +244,16 @@ def test_parts_in_one_call_equal_parts_apart() -> None:
     bb = ck.belly_b[None, :, None]
     belly_a = (sk.l2[:, None, :] + bb * (sk.r2 - sk.l2)[:, None, :]).reshape(-1, 3)
     belly_b = (sk.l1[:, None, :] + bb * (sk.r1 - sk.l1)[:, None, :]).reshape(-1, 3)
-    ref = [
-        ck.part(sk.l2, sk.l1),
-        ck.part(sk.r2, sk.r1),
-        ck.part(belly_a, belly_b, group=ck.belly_b.size),
-    ]
-    ref += [ck.flipper_part(sk, j, q[:, col]) for j, col in enumerate(FLIPPERS)]
+    segs = [(sk.l2, sk.l1, 1), (sk.r2, sk.r1, 1), (belly_a, belly_b, ck.belly_b.size)]
+    segs += [(*ck.flipper_segment(sk, j, q[:, col]), 1) for j, col in enumerate(FLIPPERS)]
+    ref = [_part_reference(ck, a, b, group) for a, b, group in segs]
     got = ck.parts(q)
     assert len(got) == 7
-    for r, g in zip(ref, got, strict=True):
+    apart = [ck.part(a, b, group) for a, b, group in segs]
+    for r, g, one in zip(ref, got, apart, strict=True):
         for name in ("clearance", "fail", "touch", "support", "touch_xy", "touch_mask"):
             assert np.array_equal(getattr(r, name), getattr(g, name)), name
+            assert np.array_equal(getattr(r, name), getattr(one, name)), name
     for r, g in zip(ref, ck.parts(q, support=False), strict=True):
         for name in ("clearance", "fail", "touch", "touch_xy", "touch_mask"):
             assert np.array_equal(getattr(r, name), getattr(g, name)), name
@@ -245,6 +262,9 @@ def test_parts_in_one_call_equal_parts_apart() -> None:
     touch = np.concatenate([p.touch for p in got])
     assert (fails == 0).any() and (fails != 0).any() and touch.any() and not touch.all()
     idx = rng.integers(0, n, 57)
+    cost = ck.cost(q)
+    assert np.array_equal(ck.cost(q[idx]), cost[idx])  # a subset's cost: the costs' subset
+    assert np.unique(cost).size > n // 2
     taken, direct = sk.take(idx), skeleton(q[idx], robot)
     for name in ("l2", "r2", "l1", "r1", "l0", "r0", "l3", "r3", "x_b", "y_b", "z_b"):
         assert np.array_equal(getattr(taken, name), getattr(direct, name)), name
