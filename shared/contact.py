@@ -267,7 +267,10 @@ def _grid_args(grid: Grid) -> tuple[FloatArray, float, float, float]:
 def _owned(x: FloatArray, shape: tuple[int, ...]) -> FloatArray:
     """A fresh writable C-contiguous float64 copy of ``x`` broadcast to ``shape``: the
     kernels' per-element inputs, always of one array type."""
-    return np.array(np.broadcast_to(np.asarray(x, np.float64), shape), order="C", copy=True)
+    a = np.asarray(x, np.float64)
+    if a.shape == shape:  # nothing to broadcast (the common case): a plain copy
+        return np.array(a, order="C", copy=True)
+    return np.array(np.broadcast_to(a, shape), order="C", copy=True)
 
 
 def _points(x: FloatArray) -> FloatArray:

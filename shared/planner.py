@@ -366,20 +366,22 @@ class Planner:
             g2 = vertical_first_contact(
                 self.grid, piv, ctx.d, g.base_length + g.front_flipper_length, self.eps_u
             )
-            zz: list[float] = []
-            pp: list[float] = []
+            # per height: its contact pitches and those near the previous ones, deduplicated
+            per_z = []
             for i in range(z.size):
-                cands = self._pitch_candidates(float(g1[i]), float(g2[i]), z[i] <= d_p + cfg.eps)
-                if prev_p is not None:
-                    cands = np.concatenate([cands, near_prev])
-                cands = _dedup(cands, _PITCH_QUANTUM)
-                cands = cands[(cands >= lim.pitch_min) & (cands <= lim.pitch_max)]
-                zz.extend([float(z[i])] * cands.size)
-                pp.extend(cands.tolist())
-            if not pp:
+                per_z.append(
+                    self._pitch_candidates(float(g1[i]), float(g2[i]), z[i] <= d_p + cfg.eps)
+                )
+                per_z.append(near_prev)
+            sizes = np.array([c.size for c in per_z]).reshape(-1, 2).sum(axis=1)
+            pp_a, at = _dedup_groups(
+                np.concatenate(per_z), np.repeat(np.arange(z.size), sizes), _PITCH_QUANTUM
+            )
+            in_range = (pp_a >= lim.pitch_min) & (pp_a <= lim.pitch_max)
+            pp_a, zz_a = pp_a[in_range], z[at[in_range]]
+            if pp_a.size == 0:
                 fails.append(np.array([CODE["pitch_range"]], np.int16))
                 continue
-            zz_a, pp_a = np.asarray(zz), np.asarray(pp)
             pre = self._prefilter(ctx, side, ph, d_p, zz_a, pp_a, prev)
             keep = pre == 0
             fails.append(pre[~keep])
@@ -508,36 +510,41 @@ class Planner:
         flat = np.abs(q[:, ROLL]) < 1e-12
         heading = np.column_stack([np.cos(q[:, YAW]), np.sin(q[:, YAW])])
         lo, hi = lim.flipper_min, lim.flipper_max
+        # both sides' front flippers in one call of each contact function, then the rears
         specs = (
-            (sk.l1, xb, g.front_flipper_length, 1.0),
-            (sk.r1, xb, g.front_flipper_length, 1.0),
-            (sk.l2, -xb, g.rear_flipper_length, -1.0),
-            (sk.r2, -xb, g.rear_flipper_length, -1.0),
+            ((sk.l1, sk.r1), xb, g.front_flipper_length, 1.0),
+            ((sk.l2, sk.r2), -xb, g.rear_flipper_length, -1.0),
         )
-        for j, (piv, e1, length, sgn) in enumerate(specs):
-            ang = np.empty(m)
+        for pair, (pivots, e1, length, sgn) in enumerate(specs):
+            ang = np.empty((2, m))
             if flat.any():
                 gam = vertical_first_contact(
-                    self.grid, piv[flat], sgn * heading[flat], length, self.eps_u
+                    self.grid,
+                    np.concatenate([p[flat] for p in pivots]),
+                    np.tile(sgn * heading[flat], (2, 1)),
+                    length,
+                    self.eps_u,
                 )
                 # front: alpha = gamma + theta ; rear: beta = gamma - theta
-                theta = q[flat, PITCH]
+                theta = np.tile(q[flat, PITCH], 2)
                 a = gam + sgn * theta
                 gmax = hi - sgn * theta
                 a = np.where(gam >= gmax, np.inf, a)
-                ang[flat] = a
+                ang[:, flat] = a.reshape(2, -1)
             if (~flat).any():
                 nf = ~flat
-                ang[nf] = tilted_first_contact(
+                k = 2 * int(nf.sum())
+                ang[:, nf] = tilted_first_contact(
                     self.grid,
-                    piv[nf],
-                    e1[nf],
-                    zb[nf],
+                    np.concatenate([p[nf] for p in pivots]),
+                    np.tile(e1[nf], (2, 1)),
+                    np.tile(zb[nf], (2, 1)),
                     length,
-                    np.full(nf.sum(), lo),
-                    np.full(nf.sum(), hi),
-                )
-            out[:, j] = ang
+                    np.full(k, lo),
+                    np.full(k, hi),
+                ).reshape(2, -1)
+            out[:, 2 * pair] = ang[0]
+            out[:, 2 * pair + 1] = ang[1]
         blocked = out == np.inf
         out = np.where(blocked, hi, out)
         out = np.where(out < lo, lo, out)
@@ -818,6 +825,25 @@ def _dedup(values: FloatArray, quantum: float) -> FloatArray:
     v = v[np.isfinite(v)]
     _, first = np.unique(np.floor(v / quantum + 0.5), return_index=True)
     return np.sort(v[first])
+
+
+def _dedup_groups(
+    values: FloatArray, group: NDArray[np.intp], quantum: float
+) -> tuple[FloatArray, NDArray[np.intp]]:
+    """``_dedup`` of each group's values at once: values (N,) of groups (N,) -> the kept
+    values and their groups, by group and, within one, sorted (the first listed of a
+    ``quantum`` bin wins, as in ``_dedup``)."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    fin = np.isfinite(v)
+    v, g = v[fin], np.asarray(group, np.intp)[fin]
+    key = np.floor(v / quantum + 0.5)
+    order = np.lexsort((key, g))  # stable: by group, then bin, then position
+    ks, gs = key[order], g[order]
+    new = np.ones(order.size, bool)
+    new[1:] = (ks[1:] != ks[:-1]) | (gs[1:] != gs[:-1])
+    vf, gf = v[order[new]], g[order[new]]
+    out = np.lexsort((vf, gf))
+    return vf[out], gf[out]
 
 
 def _unique_rows(key: FloatArray) -> tuple[NDArray[np.intp], NDArray[np.intp]]:

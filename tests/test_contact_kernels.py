@@ -405,3 +405,24 @@ def test_vertical_candidates_kernel_level_ground_is_one_candidate() -> None:
     ref = vertical_first_contact_numpy(g, p, d, 0.135, 0.005)
     assert np.array_equal(ref, np.zeros(2))
     assert np.array_equal(vertical_first_contact(g, p, d, 0.135, 0.005), ref)
+
+
+def test_owned_copies_are_fresh_c_contiguous_float64() -> None:
+    """The kernels' input copies: broadcast or not, from views, transposes and integers, a
+    fresh writable C-contiguous float64 array of the broadcast values."""
+    from shared.contact import _owned
+
+    base = np.arange(12.0).reshape(3, 4)
+    for x, shape in (
+        (base.T, (4, 3)),  # same shape, not C-contiguous
+        (base[:, 1], (3,)),  # a strided view
+        (np.arange(3), (3,)),  # integers
+        (base[0], (5, 4)),  # broadcast rows
+        (2.5, (4,)),  # a scalar
+    ):
+        got = _owned(x, shape)
+        assert got.shape == shape and got.dtype == np.float64
+        assert got.flags.c_contiguous and got.flags.writeable and got.flags.owndata
+        assert np.array_equal(got, np.broadcast_to(np.asarray(x, np.float64), shape))
+        got[...] = -1.0
+    assert np.array_equal(base, np.arange(12.0).reshape(3, 4))  # inputs untouched

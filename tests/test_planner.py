@@ -179,6 +179,31 @@ def test_unique_rows_equals_numpy_unique(seed: int) -> None:
         assert np.array_equal(got_inv, inv.reshape(-1))
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_dedup_groups_equals_dedup_per_group(seed: int) -> None:
+    """The pitch candidates' dedup of all heights at once is ``_dedup`` of each height's:
+    values with repeats, values in one bin, -0.0 beside 0.0, inf and NaN, empty groups."""
+    from shared.planner import _dedup, _dedup_groups
+
+    rng = np.random.default_rng(70 + seed)
+    q = math.radians(0.5)
+    groups = []
+    for k in range(30):
+        v = np.round(rng.uniform(-1.0, 1.0, rng.integers(0, 12)), 2)
+        if k % 3 == 0:
+            v = np.concatenate([v, v[:3] + 0.1 * q, [0.0, -0.0]])  # same bins
+        if k % 5 == 0:
+            v = np.concatenate([v, [np.inf, np.nan, -np.inf]])
+        groups.append(v)
+    values = np.concatenate(groups)
+    group = np.repeat(np.arange(len(groups)), [g.size for g in groups])
+    got_v, got_g = _dedup_groups(values, group, q)
+    want = [_dedup(g, q) for g in groups]
+    assert np.array_equal(got_v, np.concatenate(want))
+    assert np.array_equal(got_g, np.repeat(np.arange(len(groups)), [w.size for w in want]))
+    assert sum(w.size for w in want) < np.isfinite(values).sum()  # some were dropped
+
+
 @pytest.mark.parametrize("n", [1, 7, 50])
 def test_flipper_variants_equal_the_loop(n: int) -> None:
     """The children's flipper variants, built at once, are the per-variant loop's, in its
@@ -268,6 +293,59 @@ def test_parts_in_one_call_equal_parts_apart() -> None:
     taken, direct = sk.take(idx), skeleton(q[idx], robot)
     for name in ("l2", "r2", "l1", "r1", "l0", "r0", "l3", "r3", "x_b", "y_b", "z_b"):
         assert np.array_equal(getattr(taken, name), getattr(direct, name)), name
+
+
+def test_flipper_contacts_equal_each_flipper_apart() -> None:
+    """The planner's first-contact flipper angles, both sides of an end in one call, equal
+    each flipper's own call (vertical plane when level, tilted otherwise), bit for bit."""
+    from shared.contact import tilted_first_contact, vertical_first_contact
+    from shared.kinematics import skeleton
+
+    robot = _robot()
+    g, lim = robot.geometry, robot.limits
+    emap = load_map("step:angle=20", (0.0, 0.0), (1.5, 0.0))
+    planner = Planner(inflate_map(emap, g.wheel_radius), robot, PlannerConfig())
+    rng = np.random.default_rng(13)
+    n = 120
+    q = np.full((n, 10), np.nan)
+    q[:, 0] = rng.uniform(0.0, 1.3, n)
+    q[:, 1] = rng.uniform(-0.05, 0.05, n)
+    q[:, 2] = rng.uniform(0.0, 0.2, n)
+    q[:, 3] = rng.uniform(-0.2, 0.2, n)
+    q[:, 4] = rng.uniform(-0.5, 0.5, n)
+    q[:, 5] = np.where(rng.random(n) < 0.5, 0.0, rng.uniform(-0.3, 0.3, n))
+    sk = skeleton(q, robot)
+    got, blocked = planner._flipper_contacts(q, sk)
+    flat = q[:, ROLL] == 0.0
+    heading = np.column_stack([np.cos(q[:, 3]), np.sin(q[:, 3])])
+    want = np.empty((n, 4))
+    for j, (piv, e1, length, sgn) in enumerate(
+        (
+            (sk.l1, sk.x_b, g.front_flipper_length, 1.0),
+            (sk.r1, sk.x_b, g.front_flipper_length, 1.0),
+            (sk.l2, -sk.x_b, g.rear_flipper_length, -1.0),
+            (sk.r2, -sk.x_b, g.rear_flipper_length, -1.0),
+        )
+    ):
+        gam = vertical_first_contact(
+            planner.grid, piv[flat], sgn * heading[flat], length, planner.eps_u
+        )
+        theta = q[flat, PITCH]
+        want[flat, j] = np.where(gam >= lim.flipper_max - sgn * theta, np.inf, gam + sgn * theta)
+        k = int((~flat).sum())
+        want[~flat, j] = tilted_first_contact(
+            planner.grid,
+            piv[~flat],
+            e1[~flat],
+            sk.z_b[~flat],
+            length,
+            np.full(k, lim.flipper_min),
+            np.full(k, lim.flipper_max),
+        )
+    assert np.array_equal(blocked, want == np.inf)
+    want = np.where(want == np.inf, lim.flipper_max, want)
+    assert np.array_equal(got, np.where(want < lim.flipper_min, lim.flipper_min, want))
+    assert blocked.any() and not blocked.all() and flat.any() and not flat.all()
 
 
 def test_sweep_ok_equals_sweep() -> None:
