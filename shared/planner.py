@@ -295,13 +295,10 @@ class Planner:
         sf = np.maximum(np.maximum(left.support, right.support), belly.support)[pose_of]
         ffail = np.zeros(children.shape[0], np.int16)
         # each flipper's distinct (pose, angle): their segments evaluated in one call
-        invs, segs = [], []
-        for j, col in enumerate(FLIPPERS):
-            key = np.column_stack([pose_of, np.round(children[:, col], 9)])
-            first_k, inv = _unique_rows(key)
-            uk = key[first_k]
-            piv, tip = ck.flipper_segment(sk.take(uk[:, 0].astype(np.intp)), j, uk[:, 1])
-            invs.append(inv)
+        segs = []
+        distinct, invs = _flipper_keys(children, pose_of)
+        for j, rows in enumerate(distinct):
+            piv, tip = ck.flipper_segment(sk.take(rows[:, 0].astype(np.intp)), j, rows[:, 1])
             segs.append((piv, tip, 1))
         for j, (part, inv) in enumerate(zip(ck.parts_of(segs), invs, strict=True)):
             clear = np.minimum(clear, part.clearance[inv])
@@ -864,6 +861,43 @@ def _unique_rows(key: FloatArray) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     inv = np.empty(n, np.intp)
     inv[order] = np.cumsum(new) - 1
     return order[new], inv
+
+
+def _flipper_keys(
+    children: FloatArray, pose_of: NDArray[np.intp]
+) -> tuple[list[FloatArray], list[NDArray[np.intp]]]:
+    """Per flipper (alpha_l, alpha_r, beta_l, beta_r) of children (C, NQ) of poses
+    ``pose_of`` (C,): its distinct (pose, angle rounded to 1e-9) rows (U_j, 2) in
+    ``_unique_rows``' order and each child's row (C,). All four found in one dedup, the
+    flipper first in the key, so that each flipper's rows are those of its own dedup
+    (``_flipper_keys_apart``, the reference)."""
+    c = children.shape[0]
+    key = np.column_stack(
+        [
+            np.repeat(np.arange(4.0), c),
+            np.tile(pose_of, 4),
+            np.round(children[:, list(FLIPPERS)].T.ravel(), 9),
+        ]
+    )
+    first, inv = _unique_rows(key)
+    uk = key[first]
+    bounds = np.searchsorted(uk[:, 0], np.arange(5.0))
+    rows = [uk[bounds[j] : bounds[j + 1], 1:] for j in range(4)]
+    invs = [inv[j * c : (j + 1) * c] - bounds[j] for j in range(4)]
+    return rows, invs
+
+
+def _flipper_keys_apart(
+    children: FloatArray, pose_of: NDArray[np.intp]
+) -> tuple[list[FloatArray], list[NDArray[np.intp]]]:
+    """``_flipper_keys`` one flipper at a time: the reference the tests compare with."""
+    rows, invs = [], []
+    for col in FLIPPERS:
+        key = np.column_stack([pose_of, np.round(children[:, col], 9)])
+        first, inv = _unique_rows(key)
+        rows.append(key[first])
+        invs.append(inv)
+    return rows, invs
 
 
 def _flipper_variants(

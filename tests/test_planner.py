@@ -204,6 +204,29 @@ def test_dedup_groups_equals_dedup_per_group(seed: int) -> None:
     assert sum(w.size for w in want) < np.isfinite(values).sum()  # some were dropped
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_flipper_keys_equal_each_flipper_apart(seed: int) -> None:
+    """The children's distinct (pose, flipper angle) rows, found for all four flippers in
+    one dedup, are each flipper's own dedup's rows and inverse: many repeated angles, angles
+    equal up to the rounding, one pose and many."""
+    from shared.planner import _flipper_keys, _flipper_keys_apart
+
+    rng = np.random.default_rng(90 + seed)
+    for c, m in ((1, 1), (40, 1), (300, 17)):
+        children = np.zeros((c, 10))
+        children[:, 6:] = rng.integers(-3, 4, (c, 4)) * 0.1
+        children[::3, 6:] += 1e-12  # the same angle after rounding
+        pose_of = rng.integers(0, m, c)
+        rows, invs = _flipper_keys(children, pose_of)
+        ref_rows, ref_invs = _flipper_keys_apart(children, pose_of)
+        for j in range(4):
+            assert np.array_equal(rows[j], ref_rows[j])
+            assert np.array_equal(invs[j], ref_invs[j])
+            assert np.array_equal(rows[j][invs[j], 0], pose_of)
+        if c > 1:
+            assert min(r.shape[0] for r in rows) < c  # repeats were found
+
+
 @pytest.mark.parametrize("n", [1, 7, 50])
 def test_flipper_variants_equal_the_loop(n: int) -> None:
     """The children's flipper variants, built at once, are the per-variant loop's, in its
