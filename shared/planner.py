@@ -44,8 +44,8 @@ from shared.kinematics import (
     PITCH,
     ROLL,
     YAW,
+    Skeleton,
     origin_from_reference,
-    rotation,
     skeleton,
 )
 from shared.planner_config import PlannerConfig
@@ -229,12 +229,14 @@ class Planner:
         """Check the bases of rolled poses, place their flippers cheapest pose first and add
         the best children to ``sel``. Returns the deepest failure seen and the child count."""
         worst = 0
-        base = self.checker.base_parts(skeleton(poses, self.robot))
+        sk = skeleton(poses, self.robot)  # flipper-independent parts only are used below
+        base = self.checker.base_parts(sk)
         bfail = first_failure([p.fail for p in base])
         if (bfail != 0).any():
             worst = int(bfail.max())
             keep = bfail == 0
             poses = poses[keep]
+            sk = sk.take(keep)
             base = (base[0].subset(keep), base[1].subset(keep), base[2].subset(keep))
         if poses.shape[0] == 0:
             return worst, 0
@@ -257,12 +259,13 @@ class Planner:
             start, size = stop, 2 * size
             sub = poses[idx]
             sub_base = (base[0].subset(idx), base[1].subset(idx), base[2].subset(idx))
-            contacts, blocked = self._flipper_contacts(sub)
+            sub_sk = sk.take(idx)
+            contacts, blocked = self._flipper_contacts(sub, sub_sk)
             children, parent, pose_of, tfail = self._children(sub, contacts, blocked, prev)
             if children.shape[0] == 0:
                 worst = max(worst, int(tfail.max()) if tfail.size else 0)
                 continue
-            a = self._assess_children(sub, sub_base, children, pose_of, tfail)
+            a = self._assess_children(sub, sub_sk, pcost[idx], sub_base, children, pose_of, tfail)
             n_children += children.shape[0]
             good = np.nonzero(a.fail == 0)[0]
             if good.size == 0:
@@ -274,12 +277,16 @@ class Planner:
     def _assess_children(
         self,
         poses: FloatArray,
+        sk: Skeleton,
+        pose_cost: FloatArray,
         base: tuple[PartEval, PartEval, PartEval],
         children: FloatArray,
         pose_of: NDArray[np.intp],
         tfail: NDArray[np.int16],
     ) -> Assessment:
-        """Every configuration check of the children, from per-pose and per-flipper parts."""
+        """Every configuration check of the children, from per-pose and per-flipper parts
+        (``sk``: the poses' skeletons, of which the flipper-independent points are used;
+        ``pose_cost``: the poses' ``Checker.cost``)."""
         ck = self.checker
         left, right, belly = base
         clear = np.minimum(np.minimum(left.clearance, right.clearance), belly.clearance)[pose_of]
@@ -287,12 +294,13 @@ class Planner:
         sup_r = right.touch[pose_of].copy()
         sf = np.maximum(np.maximum(left.support, right.support), belly.support)[pose_of]
         ffail = np.zeros(children.shape[0], np.int16)
-        for j, col in enumerate(FLIPPERS):
-            key = np.column_stack([pose_of, np.round(children[:, col], 9)])
-            first_k, inv = _unique_rows(key)
-            uk = key[first_k]
-            sk = skeleton(poses[uk[:, 0].astype(np.intp)], self.robot)
-            part = ck.flipper_part(sk, j, uk[:, 1])
+        # each flipper's distinct (pose, angle): their segments evaluated in one call
+        segs = []
+        distinct, invs = _flipper_keys(children, pose_of)
+        for j, rows in enumerate(distinct):
+            piv, tip = ck.flipper_segment(sk.take(rows[:, 0].astype(np.intp)), j, rows[:, 1])
+            segs.append((piv, tip, 1))
+        for j, (part, inv) in enumerate(zip(ck.parts_of(segs), invs, strict=True)):
             clear = np.minimum(clear, part.clearance[inv])
             ffail = np.where(ffail == 0, part.fail[inv], ffail).astype(np.int16)
             if j in (0, 2):
@@ -309,7 +317,7 @@ class Planner:
         fail = np.where(
             (fail == 0) & (margin < self.cfg.min_stability_margin), CODE["stability"], fail
         ).astype(np.int16)
-        cost = ck.cost(poses)[pose_of]
+        cost = pose_cost[pose_of]
         return Assessment(fail, clear, sup_l, sup_r, margin, cost)
 
     def _pose_candidates(
@@ -322,6 +330,17 @@ class Planner:
         fails: list[NDArray[np.int16]] = []
         left = np.array([-ctx.d[1], ctx.d[0]])
         centre = ctx.start + s * ctx.d
+        ref = skeleton(prev.q, self.robot) if prev is not None else None
+        prev_p = np.unique(np.round(prev.q[:, PITCH], 4)) if prev is not None else None
+        near_prev = np.zeros(0)  # the pitches near the previous ones, for every height
+        if prev_p is not None:
+            offs = np.asarray(cfg.pitch_offsets)
+            near_prev = np.concatenate(
+                [
+                    (prev_p[:, None] + offs[None, :]).ravel(),
+                    (prev_p[:, None] - offs[None, :]).ravel(),
+                ]
+            )
         for side in (1, -1):
             ph = centre + side * 0.5 * g.track_separation * left
             d_p = float(self.grid.at(np.array(ph[0]), np.array(ph[1])))
@@ -332,8 +351,7 @@ class Planner:
                 )
                 continue
             zs = [d_p + k * cfg.height_step for k in range(cfg.height_samples)]
-            if prev is not None:
-                ref = skeleton(prev.q, self.robot)
+            if ref is not None:
                 zr = (ref.l2 if side == 1 else ref.r2)[:, 2]
                 zs.extend((zr[:, None] + np.asarray(cfg.height_offsets)[None, :]).ravel())
             z = _dedup(np.asarray(zs), _HEIGHT_QUANTUM)
@@ -345,28 +363,22 @@ class Planner:
             g2 = vertical_first_contact(
                 self.grid, piv, ctx.d, g.base_length + g.front_flipper_length, self.eps_u
             )
-            prev_p = np.unique(np.round(prev.q[:, PITCH], 4)) if prev is not None else None
-            zz: list[float] = []
-            pp: list[float] = []
+            # per height: its contact pitches and those near the previous ones, deduplicated
+            per_z = []
             for i in range(z.size):
-                cands = self._pitch_candidates(float(g1[i]), float(g2[i]), z[i] <= d_p + cfg.eps)
-                if prev_p is not None:
-                    offs = np.asarray(cfg.pitch_offsets)
-                    cands = np.concatenate(
-                        [
-                            cands,
-                            (prev_p[:, None] + offs[None, :]).ravel(),
-                            (prev_p[:, None] - offs[None, :]).ravel(),
-                        ]
-                    )
-                cands = _dedup(cands, _PITCH_QUANTUM)
-                cands = cands[(cands >= lim.pitch_min) & (cands <= lim.pitch_max)]
-                zz.extend([float(z[i])] * cands.size)
-                pp.extend(cands.tolist())
-            if not pp:
+                per_z.append(
+                    self._pitch_candidates(float(g1[i]), float(g2[i]), z[i] <= d_p + cfg.eps)
+                )
+                per_z.append(near_prev)
+            sizes = np.array([c.size for c in per_z]).reshape(-1, 2).sum(axis=1)
+            pp_a, at = _dedup_groups(
+                np.concatenate(per_z), np.repeat(np.arange(z.size), sizes), _PITCH_QUANTUM
+            )
+            in_range = (pp_a >= lim.pitch_min) & (pp_a <= lim.pitch_max)
+            pp_a, zz_a = pp_a[in_range], z[at[in_range]]
+            if pp_a.size == 0:
                 fails.append(np.array([CODE["pitch_range"]], np.int16))
                 continue
-            zz_a, pp_a = np.asarray(zz), np.asarray(pp)
             pre = self._prefilter(ctx, side, ph, d_p, zz_a, pp_a, prev)
             keep = pre == 0
             fails.append(pre[~keep])
@@ -480,51 +492,56 @@ class Planner:
         q[:, YAW], q[:, PITCH], q[:, ROLL] = yaw, pitch, roll
         return q, fail
 
-    def _flipper_contacts(self, poses: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]]:
+    def _flipper_contacts(
+        self, poses: FloatArray, sk: Skeleton
+    ) -> tuple[FloatArray, NDArray[np.bool_]]:
         """First-contact flipper angles (M, 4) in the order alpha_l, alpha_r, beta_l, beta_r,
         at their lower limit where nothing is touched; ``blocked`` (M, 4) where the flipper
-        touches already at its upper limit."""
+        touches already at its upper limit. ``sk``: the poses' skeletons (the pivots and the
+        body axes are used: they do not depend on the flipper angles)."""
         g, lim = self.robot.geometry, self.robot.limits
         m = poses.shape[0]
-        q = poses.copy()
-        q[:, list(FLIPPERS)] = 0.0
-        sk = skeleton(q, self.robot)
-        rot = rotation(q[:, YAW], q[:, PITCH], q[:, ROLL])
-        xb, zb = rot[:, :, 0], rot[:, :, 2]
+        q = poses
+        xb, zb = sk.x_b, sk.z_b
         out = np.empty((m, 4))
         flat = np.abs(q[:, ROLL]) < 1e-12
         heading = np.column_stack([np.cos(q[:, YAW]), np.sin(q[:, YAW])])
         lo, hi = lim.flipper_min, lim.flipper_max
+        # both sides' front flippers in one call of each contact function, then the rears
         specs = (
-            (sk.l1, xb, g.front_flipper_length, 1.0),
-            (sk.r1, xb, g.front_flipper_length, 1.0),
-            (sk.l2, -xb, g.rear_flipper_length, -1.0),
-            (sk.r2, -xb, g.rear_flipper_length, -1.0),
+            ((sk.l1, sk.r1), xb, g.front_flipper_length, 1.0),
+            ((sk.l2, sk.r2), -xb, g.rear_flipper_length, -1.0),
         )
-        for j, (piv, e1, length, sgn) in enumerate(specs):
-            ang = np.empty(m)
+        for pair, (pivots, e1, length, sgn) in enumerate(specs):
+            ang = np.empty((2, m))
             if flat.any():
                 gam = vertical_first_contact(
-                    self.grid, piv[flat], sgn * heading[flat], length, self.eps_u
+                    self.grid,
+                    np.concatenate([p[flat] for p in pivots]),
+                    np.tile(sgn * heading[flat], (2, 1)),
+                    length,
+                    self.eps_u,
                 )
                 # front: alpha = gamma + theta ; rear: beta = gamma - theta
-                theta = q[flat, PITCH]
+                theta = np.tile(q[flat, PITCH], 2)
                 a = gam + sgn * theta
                 gmax = hi - sgn * theta
                 a = np.where(gam >= gmax, np.inf, a)
-                ang[flat] = a
+                ang[:, flat] = a.reshape(2, -1)
             if (~flat).any():
                 nf = ~flat
-                ang[nf] = tilted_first_contact(
+                k = 2 * int(nf.sum())
+                ang[:, nf] = tilted_first_contact(
                     self.grid,
-                    piv[nf],
-                    e1[nf],
-                    zb[nf],
+                    np.concatenate([p[nf] for p in pivots]),
+                    np.tile(e1[nf], (2, 1)),
+                    np.tile(zb[nf], (2, 1)),
                     length,
-                    np.full(nf.sum(), lo),
-                    np.full(nf.sum(), hi),
-                )
-            out[:, j] = ang
+                    np.full(k, lo),
+                    np.full(k, hi),
+                ).reshape(2, -1)
+            out[:, 2 * pair] = ang[0]
+            out[:, 2 * pair + 1] = ang[1]
         blocked = out == np.inf
         out = np.where(blocked, hi, out)
         out = np.where(out < lo, lo, out)
@@ -570,32 +587,20 @@ class Planner:
         opt = np.stack(options, axis=2)  # (C0, 4, V)
         opt_ok = (opt >= c[:, :, None] - 1e-9) & (opt <= hi + 1e-9)
         opt_ok &= np.abs(opt - prev_f[:, :, None]) <= rate + 1e-9
-        variants = []
-        nv = opt.shape[2]
-        for vf in range(nv):
-            for vr in range(nv):
-                pick = np.array([vf, vf, vr, vr])
-                ang = opt[:, np.arange(4), pick]
-                ok = opt_ok[:, np.arange(4), pick].all(axis=1)
-                variants.append((ang, ok))
-        qs, ps, ms, fs = [], [], [], []
-        for ang, ok in variants:
-            q = poses[mi].copy()
-            q[:, fl] = ang
-            f = np.where(ok, 0, CODE["step_flipper"])
-            f = np.where(pose_bad[mi], CODE["flipper_above_limit"], f)
-            qs.append(q)
-            ps.append(pi)
-            ms.append(mi)
-            fs.append(f.astype(np.int16))
-        q, p_, m_, f_ = (np.concatenate(x) for x in (qs, ps, ms, fs))
+        ang, ok = _flipper_variants(opt, opt_ok)
+        nvar = ang.shape[0] // pi.size
+        p_, m_ = np.tile(pi, nvar), np.tile(mi, nvar)
+        f_ = np.where(ok, 0, CODE["step_flipper"])
+        f_ = np.where(pose_bad[m_], CODE["flipper_above_limit"], f_).astype(np.int16)
         # identical children (same pose and flippers from different parents): keep the one
         # whose parent has the lowest accumulated cost
         order = np.argsort(prev.total[p_], kind="stable")
-        key = np.column_stack([m_[order], np.round(q[order][:, fl], 9)])
+        key = np.column_stack([m_[order], np.round(ang[order], 9)])
         first, _ = _unique_rows(key)
         sel = order[np.sort(first)]
-        return q[sel], p_[sel], m_[sel], f_[sel]
+        q = poses[m_[sel]]
+        q[:, fl] = ang[sel]
+        return q, p_[sel], m_[sel], f_[sel]
 
     def _select(
         self,
@@ -819,6 +824,25 @@ def _dedup(values: FloatArray, quantum: float) -> FloatArray:
     return np.sort(v[first])
 
 
+def _dedup_groups(
+    values: FloatArray, group: NDArray[np.intp], quantum: float
+) -> tuple[FloatArray, NDArray[np.intp]]:
+    """``_dedup`` of each group's values at once: values (N,) of groups (N,) -> the kept
+    values and their groups, by group and, within one, sorted (the first listed of a
+    ``quantum`` bin wins, as in ``_dedup``)."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    fin = np.isfinite(v)
+    v, g = v[fin], np.asarray(group, np.intp)[fin]
+    key = np.floor(v / quantum + 0.5)
+    order = np.lexsort((key, g))  # stable: by group, then bin, then position
+    ks, gs = key[order], g[order]
+    new = np.ones(order.size, bool)
+    new[1:] = (ks[1:] != ks[:-1]) | (gs[1:] != gs[:-1])
+    vf, gf = v[order[new]], g[order[new]]
+    out = np.lexsort((vf, gf))
+    return vf[out], gf[out]
+
+
 def _unique_rows(key: FloatArray) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     """What ``np.unique(key, axis=0, return_index=True, return_inverse=True)`` gives for rows
     (N, C): the index of each distinct row's first occurrence, the distinct rows in
@@ -837,6 +861,73 @@ def _unique_rows(key: FloatArray) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     inv = np.empty(n, np.intp)
     inv[order] = np.cumsum(new) - 1
     return order[new], inv
+
+
+def _flipper_keys(
+    children: FloatArray, pose_of: NDArray[np.intp]
+) -> tuple[list[FloatArray], list[NDArray[np.intp]]]:
+    """Per flipper (alpha_l, alpha_r, beta_l, beta_r) of children (C, NQ) of poses
+    ``pose_of`` (C,): its distinct (pose, angle rounded to 1e-9) rows (U_j, 2) in
+    ``_unique_rows``' order and each child's row (C,). All four found in one dedup, the
+    flipper first in the key, so that each flipper's rows are those of its own dedup
+    (``_flipper_keys_apart``, the reference)."""
+    c = children.shape[0]
+    key = np.column_stack(
+        [
+            np.repeat(np.arange(4.0), c),
+            np.tile(pose_of, 4),
+            np.round(children[:, list(FLIPPERS)].T.ravel(), 9),
+        ]
+    )
+    first, inv = _unique_rows(key)
+    uk = key[first]
+    bounds = np.searchsorted(uk[:, 0], np.arange(5.0))
+    rows = [uk[bounds[j] : bounds[j + 1], 1:] for j in range(4)]
+    invs = [inv[j * c : (j + 1) * c] - bounds[j] for j in range(4)]
+    return rows, invs
+
+
+def _flipper_keys_apart(
+    children: FloatArray, pose_of: NDArray[np.intp]
+) -> tuple[list[FloatArray], list[NDArray[np.intp]]]:
+    """``_flipper_keys`` one flipper at a time: the reference the tests compare with."""
+    rows, invs = [], []
+    for col in FLIPPERS:
+        key = np.column_stack([pose_of, np.round(children[:, col], 9)])
+        first, inv = _unique_rows(key)
+        rows.append(key[first])
+        invs.append(inv)
+    return rows, invs
+
+
+def _flipper_variants(
+    opt: FloatArray, opt_ok: NDArray[np.bool_]
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Every combination of a front option and a rear option (both sides alike) of C
+    children: options ``opt`` (C, 4, V) of the flippers alpha_l, alpha_r, beta_l, beta_r and
+    whether each is allowed ``opt_ok`` (C, 4, V). Returns the flipper angles (V * V * C, 4)
+    and whether all four are allowed (V * V * C,), variant-major: variant (vf, vr) = vf V + vr
+    holds rows [(vf V + vr) C, (vf V + vr + 1) C)."""
+    nv = opt.shape[2]
+    vf = np.repeat(np.arange(nv), nv)
+    vr = np.tile(np.arange(nv), nv)
+    ang = np.concatenate([opt[:, :2, vf], opt[:, 2:, vr]], axis=1)  # (C, 4, V * V)
+    ok = np.concatenate([opt_ok[:, :2, vf], opt_ok[:, 2:, vr]], axis=1).all(axis=1)
+    return ang.transpose(2, 0, 1).reshape(-1, 4), ok.T.reshape(-1)
+
+
+def _flipper_variants_loop(
+    opt: FloatArray, opt_ok: NDArray[np.bool_]
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """``_flipper_variants`` one variant at a time: the reference the tests compare with."""
+    angs, oks = [], []
+    four = np.arange(4)
+    for vf in range(opt.shape[2]):
+        for vr in range(opt.shape[2]):
+            pick = np.array([vf, vf, vr, vr])
+            angs.append(opt[:, four, pick])
+            oks.append(opt_ok[:, four, pick].all(axis=1))
+    return np.concatenate(angs), np.concatenate(oks)
 
 
 def _tie_end(rank: NDArray[np.float64], stop: int) -> int:

@@ -9,7 +9,8 @@ from functools import cache
 import numpy as np
 import pytest
 
-from shared.checks import CHECKS
+from shared.checks import CHECKS, Checker, PartEval
+from shared.contact import Grid, segment_gaps
 from shared.elevation import ElevationMap
 from shared.inflation import inflate_map
 from shared.kinematics import ALPHA_L, ALPHA_R, BETA_L, BETA_R, OY, PITCH, ROLL
@@ -176,6 +177,198 @@ def test_unique_rows_equals_numpy_unique(seed: int) -> None:
         got_first, got_inv = _unique_rows(key)
         assert np.array_equal(got_first, first)
         assert np.array_equal(got_inv, inv.reshape(-1))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_dedup_groups_equals_dedup_per_group(seed: int) -> None:
+    """The pitch candidates' dedup of all heights at once is ``_dedup`` of each height's:
+    values with repeats, values in one bin, -0.0 beside 0.0, inf and NaN, empty groups."""
+    from shared.planner import _dedup, _dedup_groups
+
+    rng = np.random.default_rng(70 + seed)
+    q = math.radians(0.5)
+    groups = []
+    for k in range(30):
+        v = np.round(rng.uniform(-1.0, 1.0, rng.integers(0, 12)), 2)
+        if k % 3 == 0:
+            v = np.concatenate([v, v[:3] + 0.1 * q, [0.0, -0.0]])  # same bins
+        if k % 5 == 0:
+            v = np.concatenate([v, [np.inf, np.nan, -np.inf]])
+        groups.append(v)
+    values = np.concatenate(groups)
+    group = np.repeat(np.arange(len(groups)), [g.size for g in groups])
+    got_v, got_g = _dedup_groups(values, group, q)
+    want = [_dedup(g, q) for g in groups]
+    assert np.array_equal(got_v, np.concatenate(want))
+    assert np.array_equal(got_g, np.repeat(np.arange(len(groups)), [w.size for w in want]))
+    assert sum(w.size for w in want) < np.isfinite(values).sum()  # some were dropped
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_flipper_keys_equal_each_flipper_apart(seed: int) -> None:
+    """The children's distinct (pose, flipper angle) rows, found for all four flippers in
+    one dedup, are each flipper's own dedup's rows and inverse: many repeated angles, angles
+    equal up to the rounding, one pose and many."""
+    from shared.planner import _flipper_keys, _flipper_keys_apart
+
+    rng = np.random.default_rng(90 + seed)
+    for c, m in ((1, 1), (40, 1), (300, 17)):
+        children = np.zeros((c, 10))
+        children[:, 6:] = rng.integers(-3, 4, (c, 4)) * 0.1
+        children[::3, 6:] += 1e-12  # the same angle after rounding
+        pose_of = rng.integers(0, m, c)
+        rows, invs = _flipper_keys(children, pose_of)
+        ref_rows, ref_invs = _flipper_keys_apart(children, pose_of)
+        for j in range(4):
+            assert np.array_equal(rows[j], ref_rows[j])
+            assert np.array_equal(invs[j], ref_invs[j])
+            assert np.array_equal(rows[j][invs[j], 0], pose_of)
+        if c > 1:
+            assert min(r.shape[0] for r in rows) < c  # repeats were found
+
+
+@pytest.mark.parametrize("n", [1, 7, 50])
+def test_flipper_variants_equal_the_loop(n: int) -> None:
+    """The children's flipper variants, built at once, are the per-variant loop's, in its
+    order: random options with repeated values and a random allowed mask."""
+    from shared.planner import _flipper_variants, _flipper_variants_loop
+
+    rng = np.random.default_rng(40 + n)
+    for nv in (1, 2, 6):
+        opt = np.round(rng.normal(0.0, 0.5, (n, 4, nv)), 1)
+        ok = rng.random((n, 4, nv)) < 0.8
+        ok[0] = True
+        if n > 1:
+            ok[-1, 3, -1] = False
+        ang, good = _flipper_variants(opt, ok)
+        ref_ang, ref_good = _flipper_variants_loop(opt, ok)
+        assert ang.shape == (nv * nv * n, 4)
+        assert np.array_equal(ang, ref_ang)
+        assert np.array_equal(good, ref_good)
+        assert good.any() and (n == 1 or not good.all())
+
+
+def _part_reference(ck: Checker, a: np.ndarray, b: np.ndarray, group: int) -> PartEval:
+    """A part evaluated the general way (every reduction over the part's group of segments,
+    numpy's support function): what ``Checker.part`` must give."""
+    sg = segment_gaps(ck.grid, a, b, ck.cfg.eps)
+    u = a.shape[0] // group
+    clear = sg.min_gap.reshape(u, group).min(axis=1)
+    fail = np.zeros(u, np.int16)
+    fail = np.where(clear < -ck.cfg.tol, CHECKS.index("clearance") + 1, fail)
+    fail = np.where(
+        sg.unknown.reshape(u, group).any(axis=1), CHECKS.index("unknown_cell") + 1, fail
+    )
+    fail = np.where(sg.outside.reshape(u, group).any(axis=1), CHECKS.index("outside_map") + 1, fail)
+    xy = sg.touch_xy.reshape(u, -1, 2)
+    mask = sg.touch.reshape(u, -1)
+    return PartEval(
+        clear, fail.astype(np.int16), mask.any(axis=1), ck._support_numpy(xy, mask), xy, mask
+    )
+
+
+def test_parts_in_one_call_equal_parts_apart() -> None:
+    """The checker's parts of configurations, all segments in one ``segment_gaps`` call, are
+    each part evaluated on its own, bit for bit (over a step, some configurations in it, some
+    off the map); and the skeletons and costs of a subset, taken, are the subset's."""
+    from shared.kinematics import FLIPPERS, skeleton
+
+    robot = _robot()
+    emap = load_map("step:angle=20", (0.0, 0.0), (1.5, 0.0))
+    inflated = inflate_map(emap, robot.geometry.wheel_radius)
+    grid = Grid(np.asarray(inflated.heights), inflated.resolution, inflated.origin)
+    ck = Checker(grid, robot, PlannerConfig())
+    rng = np.random.default_rng(12)
+    n = 200
+    q = np.zeros((n, 10))
+    q[:, 0] = rng.uniform(-0.1, 1.6, n)
+    q[:, 1] = rng.uniform(-0.1, 0.1, n)
+    q[:, 2] = rng.uniform(0.0, 0.25, n)
+    q[:, 3] = rng.uniform(-0.3, 0.3, n)
+    q[:, 4] = rng.uniform(-0.5, 0.5, n)
+    q[:, 5] = rng.uniform(-0.2, 0.2, n)
+    q[:, 6:] = rng.uniform(-1.5, 1.0, (n, 4))
+    sk = skeleton(q, robot)
+    bb = ck.belly_b[None, :, None]
+    belly_a = (sk.l2[:, None, :] + bb * (sk.r2 - sk.l2)[:, None, :]).reshape(-1, 3)
+    belly_b = (sk.l1[:, None, :] + bb * (sk.r1 - sk.l1)[:, None, :]).reshape(-1, 3)
+    segs = [(sk.l2, sk.l1, 1), (sk.r2, sk.r1, 1), (belly_a, belly_b, ck.belly_b.size)]
+    segs += [(*ck.flipper_segment(sk, j, q[:, col]), 1) for j, col in enumerate(FLIPPERS)]
+    ref = [_part_reference(ck, a, b, group) for a, b, group in segs]
+    got = ck.parts(q)
+    assert len(got) == 7
+    apart = [ck.part(a, b, group) for a, b, group in segs]
+    for r, g, one in zip(ref, got, apart, strict=True):
+        for name in ("clearance", "fail", "touch", "support", "touch_xy", "touch_mask"):
+            assert np.array_equal(getattr(r, name), getattr(g, name)), name
+            assert np.array_equal(getattr(r, name), getattr(one, name)), name
+    for r, g in zip(ref, ck.parts(q, support=False), strict=True):
+        for name in ("clearance", "fail", "touch", "touch_xy", "touch_mask"):
+            assert np.array_equal(getattr(r, name), getattr(g, name)), name
+        assert g.support.shape == (n, 0)
+    fails = np.concatenate([p.fail for p in got])
+    touch = np.concatenate([p.touch for p in got])
+    assert (fails == 0).any() and (fails != 0).any() and touch.any() and not touch.all()
+    idx = rng.integers(0, n, 57)
+    cost = ck.cost(q)
+    assert np.array_equal(ck.cost(q[idx]), cost[idx])  # a subset's cost: the costs' subset
+    assert np.unique(cost).size > n // 2
+    taken, direct = sk.take(idx), skeleton(q[idx], robot)
+    for name in ("l2", "r2", "l1", "r1", "l0", "r0", "l3", "r3", "x_b", "y_b", "z_b"):
+        assert np.array_equal(getattr(taken, name), getattr(direct, name)), name
+
+
+def test_flipper_contacts_equal_each_flipper_apart() -> None:
+    """The planner's first-contact flipper angles, both sides of an end in one call, equal
+    each flipper's own call (vertical plane when level, tilted otherwise), bit for bit."""
+    from shared.contact import tilted_first_contact, vertical_first_contact
+    from shared.kinematics import skeleton
+
+    robot = _robot()
+    g, lim = robot.geometry, robot.limits
+    emap = load_map("step:angle=20", (0.0, 0.0), (1.5, 0.0))
+    planner = Planner(inflate_map(emap, g.wheel_radius), robot, PlannerConfig())
+    rng = np.random.default_rng(13)
+    n = 120
+    q = np.full((n, 10), np.nan)
+    q[:, 0] = rng.uniform(0.0, 1.3, n)
+    q[:, 1] = rng.uniform(-0.05, 0.05, n)
+    q[:, 2] = rng.uniform(0.0, 0.2, n)
+    q[:, 3] = rng.uniform(-0.2, 0.2, n)
+    q[:, 4] = rng.uniform(-0.5, 0.5, n)
+    q[:, 5] = np.where(rng.random(n) < 0.5, 0.0, rng.uniform(-0.3, 0.3, n))
+    sk = skeleton(q, robot)
+    got, blocked = planner._flipper_contacts(q, sk)
+    flat = q[:, ROLL] == 0.0
+    heading = np.column_stack([np.cos(q[:, 3]), np.sin(q[:, 3])])
+    want = np.empty((n, 4))
+    for j, (piv, e1, length, sgn) in enumerate(
+        (
+            (sk.l1, sk.x_b, g.front_flipper_length, 1.0),
+            (sk.r1, sk.x_b, g.front_flipper_length, 1.0),
+            (sk.l2, -sk.x_b, g.rear_flipper_length, -1.0),
+            (sk.r2, -sk.x_b, g.rear_flipper_length, -1.0),
+        )
+    ):
+        gam = vertical_first_contact(
+            planner.grid, piv[flat], sgn * heading[flat], length, planner.eps_u
+        )
+        theta = q[flat, PITCH]
+        want[flat, j] = np.where(gam >= lim.flipper_max - sgn * theta, np.inf, gam + sgn * theta)
+        k = int((~flat).sum())
+        want[~flat, j] = tilted_first_contact(
+            planner.grid,
+            piv[~flat],
+            e1[~flat],
+            sk.z_b[~flat],
+            length,
+            np.full(k, lim.flipper_min),
+            np.full(k, lim.flipper_max),
+        )
+    assert np.array_equal(blocked, want == np.inf)
+    want = np.where(want == np.inf, lim.flipper_max, want)
+    assert np.array_equal(got, np.where(want < lim.flipper_min, lim.flipper_min, want))
+    assert blocked.any() and not blocked.all() and flat.any() and not flat.all()
 
 
 def test_sweep_ok_equals_sweep() -> None:
