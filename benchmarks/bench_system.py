@@ -70,6 +70,9 @@ def _execute(st, status: Collector, length: float) -> str:  # type: ignore[no-un
         return bool(s and s.run_id == run_id and s.state == "following")
 
     wait_for(following, 60, "following")
+    # the step that starts following still commands zero tracks: let the tracks drive first,
+    # or a deadline measured from here would end at that zero command
+    time.sleep(0.3)
     return run_id
 
 
