@@ -309,18 +309,11 @@ class Checker:
         evaluates them, S per configuration: left and right track, the belly's lines, then
         the flippers alpha_l, alpha_r, beta_l, beta_r."""
         sk = skeleton(q, self.robot)
-        g = self.robot.geometry
         bb = self.belly_b[None, :, None]
         starts = [sk.l2[:, None], sk.r2[:, None], sk.l2[:, None, :] + bb * (sk.r2 - sk.l2)[:, None]]
         ends = [sk.l1[:, None], sk.r1[:, None], sk.l1[:, None, :] + bb * (sk.r1 - sk.l1)[:, None]]
         for which, col in enumerate(FLIPPERS):
-            c, s_ = np.cos(q[:, col])[:, None], np.sin(q[:, col])[:, None]
-            if which < 2:
-                piv = sk.l1 if which == 0 else sk.r1
-                tip = piv + g.front_flipper_length * (c * sk.x_b + s_ * sk.z_b)
-            else:
-                piv = sk.l2 if which == 2 else sk.r2
-                tip = piv + g.rear_flipper_length * (-c * sk.x_b + s_ * sk.z_b)
+            piv, tip = self.flipper_segment(sk, which, q[:, col])
             starts.append(piv[:, None])
             ends.append(tip[:, None])
         a = np.concatenate(starts, axis=1).reshape(-1, 3)
