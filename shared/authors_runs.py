@@ -82,12 +82,10 @@ class AuthorsRunError(ValueError):
 # the plan
 
 
-def authors_configurations(path: Path, stem: str) -> FloatArray:
-    """The authors' planned path ``path`` (a ``.mat`` with ``path`` (N, 9)) of map ``stem``
-    as configurations (N, NQ) in METHOD's conventions, O = the midpoint of S_l2 and S_r2."""
+def _read_path(path: Path) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The authors' planned path ``path`` (a ``.mat`` with ``path`` (N, 9)): S_l2 and S_r2
+    (N, 3) as pixel row, col and z, and the seven angles (N, 7) in their conventions."""
     from scipy.io import loadmat
-
-    from shared.maps import authors_pixel_to_world
 
     try:
         raw = loadmat(path)["path"]
@@ -101,7 +99,16 @@ def authors_configurations(path: Path, stem: str) -> FloatArray:
         ang = np.array([[float(np.asarray(v).reshape(())) for v in row[2:]] for row in raw])
     except (TypeError, ValueError) as exc:
         raise AuthorsRunError(f"{path}: unexpected entries in 'path' ({exc})") from None
-    q = np.zeros((raw.shape[0], NQ))
+    return l2, r2, ang
+
+
+def authors_configurations(path: Path, stem: str) -> FloatArray:
+    """The authors' planned path ``path`` of map ``stem`` as configurations (N, NQ) in
+    METHOD's conventions, O = the midpoint of S_l2 and S_r2."""
+    from shared.maps import authors_pixel_to_world
+
+    l2, r2, ang = _read_path(path)
+    q = np.zeros((l2.shape[0], NQ))
     for pts in (l2, r2):
         x, y = authors_pixel_to_world(stem, pts[:, 0], pts[:, 1])
         q[:, OX] += 0.5 * x
@@ -299,11 +306,7 @@ def nearest_configuration(
 
 def plan_pixels(path: Path) -> FloatArray:
     """(M, 4) pixel row_l, row_r, col_l, col_r of the authors' plan file ``path``."""
-    from scipy.io import loadmat
-
-    raw = loadmat(path)["path"]
-    l2 = np.array([np.asarray(r, np.float64).reshape(3) for r in raw[:, 0]])
-    r2 = np.array([np.asarray(r, np.float64).reshape(3) for r in raw[:, 1]])
+    l2, r2, _ = _read_path(path)
     return np.column_stack([l2[:, 0], r2[:, 0], l2[:, 1], r2[:, 1]])
 
 

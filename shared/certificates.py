@@ -173,7 +173,8 @@ def issue(
     return key, cert
 
 
-def _write(path: Path, data: bytes, mode: int) -> None:
+def write_new_file(path: Path, data: bytes, mode: int) -> None:
+    """Create ``path`` (never over an existing file) with ``mode`` from the start."""
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
     try:
         os.fchmod(fd, mode)
@@ -237,13 +238,13 @@ def init_certificates(
         files += [cert_file(d, ident), key_file(d, ident)]
     prepare_directory(d, files, force=force)
     ca_key, ca_cert = make_ca(ca_name, days)
-    _write(ca_file(d), _cert_pem(ca_cert), 0o644)
-    _write(ca_key_file(d), _key_pem(ca_key), 0o600)
+    write_new_file(ca_file(d), _cert_pem(ca_cert), 0o644)
+    write_new_file(ca_key_file(d), _key_pem(ca_key), 0o600)
     for ident in identities:
         hosts = list(router_hosts) if ident == "router" else [ident]
         key, cert = issue(ca_key, ca_cert, ident, hosts, days)
-        _write(cert_file(d, ident), _cert_pem(cert), 0o644)
-        _write(key_file(d, ident), _key_pem(key), 0o600)
+        write_new_file(cert_file(d, ident), _cert_pem(cert), 0o644)
+        write_new_file(key_file(d, ident), _key_pem(key), 0o600)
     return files
 
 
@@ -331,4 +332,5 @@ __all__ = [
     "load_certificate",
     "make_ca",
     "prepare_directory",
+    "write_new_file",
 ]

@@ -216,6 +216,26 @@ def _segment_gap(
     return gap, unk, out, t_first, t_last, dx, dy
 
 
+@njit(cache=True, inline="always")
+def _block_rows(br: int, bs: int, r0: int, w: int) -> tuple[int, int]:
+    """The rows (inclusive) of block row ``br`` (blocks of ``bs``) within the window r0 +- w."""
+    return max(br * bs, r0 - w), min(br * bs + bs - 1, r0 + w)
+
+
+@njit(cache=True, inline="always")
+def _row_span(
+    row_lo: np.ndarray, row_hi: np.ndarray, ra: int, rb: int, r0: int, c0: int, w: int
+) -> tuple[int, int]:
+    """The columns (inclusive) that rows ``ra``..``rb`` may visit between them (per row
+    ``row_lo``/``row_hi``, indexed from r0 - w); empty (lo > hi) when none may."""
+    cmin, cmax = c0 + w + 1, c0 - w - 1
+    for row in range(ra, rb + 1):
+        if row_lo[row - r0 + w] <= row_hi[row - r0 + w]:
+            cmin = min(cmin, row_lo[row - r0 + w])
+            cmax = max(cmax, row_hi[row - r0 + w])
+    return cmin, cmax
+
+
 @njit(cache=True, nogil=True)
 def segment_gaps_kernel(
     d: np.ndarray,
@@ -501,13 +521,8 @@ def tilted_first_contact_kernel(
         # the blocks meeting those cells, each with a bound on its cells' angles
         nb = 0
         for br in range((r0 - w) // bs, (r0 + w) // bs + 1):
-            ra = max(br * bs, r0 - w)
-            rb = min(br * bs + bs - 1, r0 + w)
-            cmin, cmax = c0 + w + 1, c0 - w - 1
-            for row in range(ra, rb + 1):
-                if row_lo[row - r0 + w] <= row_hi[row - r0 + w]:
-                    cmin = min(cmin, row_lo[row - r0 + w])
-                    cmax = max(cmax, row_hi[row - r0 + w])
+            ra, rb = _block_rows(br, bs, r0, w)
+            cmin, cmax = _row_span(row_lo, row_hi, ra, rb, r0, c0, w)
             if cmin > cmax:
                 continue
             for bc in range(cmin // bs, cmax // bs + 1):
@@ -566,8 +581,7 @@ def tilted_first_contact_kernel(
             if bound < hi_r and (bound < lo_r or bound + centre <= best):
                 break  # neither this block nor any later one can change the maximum
             br, bc = b_row[j], b_col[j]
-            ra = max(br * bs, r0 - w)
-            rb = min(br * bs + bs - 1, r0 + w)
+            ra, rb = _block_rows(br, bs, r0, w)
             for row in range(ra, rb + 1):
                 dr = row - r0
                 cy = oy + row * h - pyi
@@ -703,13 +717,8 @@ def roll_first_contact_kernel(
         br_lo = (r0 - w) // bs
         br_hi = (r0 + w) // bs
         for br in range(br_lo, br_hi + 1):
-            ra = max(br * bs, r0 - w)
-            rb = min(br * bs + bs - 1, r0 + w)
-            cmin, cmax = c0 + w + 1, c0 - w - 1
-            for row in range(ra, rb + 1):
-                if row_lo[row - r0 + w] <= row_hi[row - r0 + w]:
-                    cmin = min(cmin, row_lo[row - r0 + w])
-                    cmax = max(cmax, row_hi[row - r0 + w])
+            ra, rb = _block_rows(br, bs, r0, w)
+            cmin, cmax = _row_span(row_lo, row_hi, ra, rb, r0, c0, w)
             if cmin > cmax:
                 continue
             for bc in range(cmin // bs, cmax // bs + 1):
@@ -746,8 +755,7 @@ def roll_first_contact_kernel(
             if b_bound[j] < up and b_bound[j] <= best:
                 break  # neither this block nor any later one can change the maximum
             br, bc = b_row[j], b_col[j]
-            ra = max(br * bs, r0 - w)
-            rb = min(br * bs + bs - 1, r0 + w)
+            ra, rb = _block_rows(br, bs, r0, w)
             for row in range(ra, rb + 1):
                 yc = oy + row * h - pyi
                 col_lo = max(row_lo[row - r0 + w], bc * bs)

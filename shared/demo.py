@@ -242,7 +242,7 @@ def _add_rendered_view(summary: dict[str, Any], run_log: Any, cfg: Any, out: Pat
             run_log, emap, load_robot(sc.robot), physics_settings(sc), out
         )
     except Exception as exc:  # noqa: BLE001 - any renderer failure is reported, not fatal
-        log.warning("render.png not made: %s", exc)
+        log.warning("render.png / render.gif not made: %s", exc)
         summary["warnings"].append(f"render.png / render.gif not made: {exc}")
     write_json_atomic(out / "summary.json", summary)
 

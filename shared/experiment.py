@@ -412,7 +412,7 @@ def run_experiment(
                     else f"planned, {len(doc['configurations'])} configurations"
                 )
             )
-            base = baseline_doc(case.spec, settings)
+            base: dict[str, Any] | None = None  # made when a baseline run is still to do
             for friction in frictions:
                 for k in range(settings.starts):
                     for variant in VARIANTS:
@@ -426,7 +426,11 @@ def run_experiment(
                         if variant == "planned" and refused:
                             results.append(_refused_result(job, doc, settings))
                             continue
-                        todo.append((job, _without_marker(doc) if variant == "planned" else base))
+                        if variant == "planned":
+                            todo.append((job, _without_marker(doc)))
+                            continue
+                        base = base or baseline_doc(case.spec, settings)
+                        todo.append((job, base))
         total = len(todo)
         say(f"{len(results)} runs already done, {total} to run ({jobs} at a time)")
         pending = {

@@ -668,9 +668,6 @@ def save_figure(fig: Figure, path: Path) -> None:
         raise
 
 
-_save = save_figure
-
-
 def _legend(ax: Axes, **kwargs: Any) -> None:
     """A legend when the axes hold labelled artists."""
     if ax.get_legend_handles_labels()[0]:
@@ -1165,7 +1162,7 @@ def _write_plan_figure(
         tol=tol,
         heading=float(plan_doc["heading"]),
     )
-    _save(fig, path)
+    save_figure(fig, path)
     return True
 
 
@@ -1227,7 +1224,7 @@ def write_run_report(
         ("flippers.png", _figure_flippers(analysis, log, summary, plan_doc, robot)),
         ("tracks.png", _figure_tracks(log, summary, plan_doc, robot)),
     ):
-        _save(fig, out / name)
+        save_figure(fig, out / name)
         figures.append(name)
     if save_log:
         log.to_npz(out / "run_log.npz")

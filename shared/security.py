@@ -74,7 +74,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import secrets
 import sys
 from collections.abc import Iterable, Sequence
@@ -90,6 +89,7 @@ from shared.certificates import (
     check_private,
     init_certificates,
     prepare_directory,
+    write_new_file,
 )
 from shared.deployment import (
     IDENTITIES,
@@ -99,6 +99,7 @@ from shared.deployment import (
     load_deployment,
 )
 from shared.keys import Keys
+from shared.toml_file import read_toml
 
 if TYPE_CHECKING:
     from shared.deployment import DeploymentConfig
@@ -399,12 +400,7 @@ def security_settings(cfg: DeploymentConfig, identity: str, *, router: bool) -> 
 
 
 def _write_private(path: Path, text: str) -> None:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    try:
-        os.fchmod(fd, 0o600)
-        os.write(fd, text.encode("utf-8"))
-    finally:
-        os.close(fd)
+    write_new_file(path, text.encode("utf-8"), 0o600)
 
 
 def init_credentials(
@@ -446,15 +442,26 @@ def security_env(directory: str | Path, mode: str = "usrpwd") -> dict[str, str]:
 def _cmd_init(args: argparse.Namespace) -> int:
     prog = "flipper security init"
     cfg = None
+    mode = args.mode
     try:
         if args.config is not None:
             # the file may already name DIR (not made yet): check everything but that
             cfg = load_deployment(args.config, overrides={"security.mode": "none"}, environ={})
+            # the mode the file asks for decides, and a --mode that contradicts it is an error
+            raw = read_toml(Path(args.config), "the deployment file", DeploymentError)
+            declared = raw.get("security", {}).get("mode")
+            if declared in ("mtls", "usrpwd"):
+                if mode is not None and mode != declared:
+                    raise DeploymentError(
+                        f"--mode {mode}, but {args.config} says [security] mode = {declared!r}"
+                    )
+                mode = declared
     except DeploymentError as exc:
         sys.stderr.write(f"{prog}: error: {exc}\n")
         return 2
+    mode = mode or "mtls"
     try:
-        if args.mode == "mtls":
+        if mode == "mtls":
             files = init_certificates(
                 args.dir,
                 IDENTITIES,
@@ -474,7 +481,7 @@ def _cmd_init(args: argparse.Namespace) -> int:
         out.write(f"  {f.name}\n")
     target = f"the deployment file {args.config}" if args.config else "the deployment file"
     out.write(f"\nAdd to {target} (or set FLIPPER_SECURITY__MODE / __CREDENTIALS):\n\n")
-    out.write(deployment_lines(d, args.mode))
+    out.write(deployment_lines(d, mode))
     if cfg is not None:
         sim = is_simulated(cfg)
         out.write(
@@ -482,13 +489,19 @@ def _cmd_init(args: argparse.Namespace) -> int:
             f"{'simulated (sim/** keys allowed)' if sim else 'not simulated (no sim/** keys)'}"
             ".\n"
         )
-        if cfg.zenoh.router_connect and args.mode == "usrpwd":
+        z = cfg.zenoh
+        plain = [e for e in (*z.connect, *z.router_listen, *z.router_connect) if e[:4] != "tls/"]
+        if mode == "mtls" and plain:
+            out.write(
+                f"warning: mtls needs tls/ endpoints; change {', '.join(plain)} in {args.config}\n"
+            )
+        if cfg.zenoh.router_connect and mode == "usrpwd":
             out.write(
                 "warning: this deployment links routers (router_connect): usrpwd cannot "
                 "authenticate a router link both ways; use --mode mtls, or connect every "
                 "service to one router\n"
             )
-    if args.mode == "mtls":
+    if mode == "mtls":
         hosts = ", ".join(args.router_host or DEFAULT_ROUTER_HOSTS)
         out.write(
             f"\nThe router's certificate names {hosts}: every tls/ endpoint that connects to "
@@ -517,9 +530,9 @@ def add_security_command(sub: Any) -> None:
     q.add_argument(
         "--mode",
         choices=("mtls", "usrpwd"),
-        default="mtls",
-        help="mtls (default: encrypted links, both ends authenticated, router links "
-        "allowed) or usrpwd",
+        default=None,
+        help="mtls (the default, unless --config's [security] mode says otherwise: encrypted "
+        "links, both ends authenticated, router links allowed) or usrpwd",
     )
     q.add_argument(
         "--router-host",

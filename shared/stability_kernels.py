@@ -36,6 +36,27 @@ def _cross(ox: float, oy: float, ax: float, ay: float, bx: float, by: float) -> 
     return (ax - ox) * (by - oy) - (ay - oy) * (bx - ox)
 
 
+@njit(cache=True, inline="always")
+def _chain_push(pts: np.ndarray, hull: np.ndarray, k: int, i: int, floor: int) -> int:
+    """Monotone chain: drop the hull's last vertices (down to ``floor`` kept) that do not
+    turn left toward point ``i``, then append ``i``; the hull's new length."""
+    while (
+        k >= floor
+        and _cross(
+            pts[hull[k - 2], 0],
+            pts[hull[k - 2], 1],
+            pts[hull[k - 1], 0],
+            pts[hull[k - 1], 1],
+            pts[i, 0],
+            pts[i, 1],
+        )
+        <= 0.0
+    ):
+        k -= 1
+    hull[k] = i
+    return k + 1
+
+
 @njit(cache=True, nogil=True)
 def hull_margin(pts: np.ndarray, cx: float, cy: float, hull: np.ndarray) -> float:
     """Signed distance of (cx, cy) inside the convex hull of the distinct points ``pts``
@@ -48,38 +69,10 @@ def hull_margin(pts: np.ndarray, cx: float, cy: float, hull: np.ndarray) -> floa
     # monotone chain: lower then upper hull, counter-clockwise, collinear points dropped
     k = 0
     for i in range(m):
-        while (
-            k >= 2
-            and _cross(
-                pts[hull[k - 2], 0],
-                pts[hull[k - 2], 1],
-                pts[hull[k - 1], 0],
-                pts[hull[k - 1], 1],
-                pts[i, 0],
-                pts[i, 1],
-            )
-            <= 0.0
-        ):
-            k -= 1
-        hull[k] = i
-        k += 1
+        k = _chain_push(pts, hull, k, i, 2)
     lower = k + 1
     for i in range(m - 2, -1, -1):
-        while (
-            k >= lower
-            and _cross(
-                pts[hull[k - 2], 0],
-                pts[hull[k - 2], 1],
-                pts[hull[k - 1], 0],
-                pts[hull[k - 1], 1],
-                pts[i, 0],
-                pts[i, 1],
-            )
-            <= 0.0
-        ):
-            k -= 1
-        hull[k] = i
-        k += 1
+        k = _chain_push(pts, hull, k, i, lower)
     nv = k - 1  # the last vertex repeats the first
     if nv < 3:
         # a point or a segment: minus the distance to every pair's segment

@@ -965,3 +965,24 @@ def test_simulated_stack_runs_with_security(mode: str, tmp_path: Path) -> None:
             status.close()
         assert st.launcher.dead() == []
     assert time.monotonic() - t0 < 60
+
+
+def test_security_init_takes_the_mode_the_deployment_file_asks_for(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """With --config, the file's [security] mode decides (a contradicting --mode is refused,
+    nothing written); mtls on a file with tcp/ endpoints says which to change."""
+    d = tmp_path / "creds"
+    dep = tmp_path / "robot.toml"
+    dep.write_text(f'[security]\nmode = "usrpwd"\ncredentials = "{d}"\n', encoding="utf-8")
+    assert flipper(["security", "init", str(d), "--config", str(dep), "--mode", "mtls"]) == 2
+    assert "says [security] mode = 'usrpwd'" in capsys.readouterr().err and not d.exists()
+    assert flipper(["security", "init", str(d), "--config", str(dep)]) == 0
+    assert users_file(d).is_file() and not (d / "ca.pem").exists()
+    capsys.readouterr()
+    plain = tmp_path / "plain.toml"
+    plain.write_text('[zenoh]\nconnect = ["tcp/10.0.0.1:7447"]\n', encoding="utf-8")
+    assert flipper(["security", "init", str(tmp_path / "pki"), "--config", str(plain)]) == 0
+    out = capsys.readouterr().out
+    assert 'mode = "mtls"' in out and "warning: mtls needs tls/ endpoints" in out
+    assert "tcp/10.0.0.1:7447" in out and (tmp_path / "pki" / "ca.pem").is_file()

@@ -116,8 +116,8 @@ def run_lockstep(
     state = initial_state(0.0)
     core = DriverCore(limits_of(robot), servo_watchdog, world.flippers)
     poses, commands, states, statuses = _Series(), _Series(), _Series(), _Series()
-    torques = getattr(world, "flipper_torques", None)
-    peak_t = np.zeros(4) if torques is not None else np.full(4, np.nan)
+    has_torques = hasattr(world, "flipper_torques")  # a physics world's; not in the protocol
+    peak_t = np.zeros(4) if has_torques else np.full(4, np.nan)
     peak_pitch = peak_roll = 0.0
     outcome: str | None = None
     end_at: float | None = None
@@ -155,7 +155,7 @@ def run_lockstep(
         q = world.q
         peak_pitch = max(peak_pitch, abs(float(q[PITCH])))
         peak_roll = max(peak_roll, abs(float(q[ROLL])))
-        if torques is not None:
+        if has_torques:
             peak_t = np.maximum(peak_t, np.abs(np.asarray(world.flipper_torques)))  # type: ignore[attr-defined]
         if max(abs(float(q[PITCH])), abs(float(q[ROLL]))) > ROLLOVER_TILT and outcome is None:
             outcome, end_at = OUTCOME_ROLLOVER, t

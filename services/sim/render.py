@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -17,6 +18,9 @@ from services.sim.mjcf import FLIPPERS, PhysicsSettings, robot_mjcf, terrain_fro
 from shared.elevation import ElevationMap
 from shared.pose import base_from_rigid_body, matrix_from_quaternion
 from shared.robot import RobotModel
+
+if TYPE_CHECKING:
+    from shared.run_report import RunLog
 
 FloatArray = NDArray[np.float64]
 
@@ -109,7 +113,7 @@ def write_gif(frames: NDArray[np.uint8], path: Path, fps: float = GIF_FPS) -> No
 
 
 def render_run(
-    run_log: object,
+    log: RunLog,
     emap: ElevationMap,
     robot: RobotModel,
     settings: PhysicsSettings,
@@ -122,9 +126,8 @@ def render_run(
     moments) of a recorded run (a ``shared.run_report.RunLog``: its valid poses and the
     measured flippers at their times) in ``out``; the file names written. ValueError when
     the log has no valid pose or no servo state."""
-    log = run_log
-    valid = np.flatnonzero(log.pose_valid)  # type: ignore[attr-defined]
-    state_t = log.state_t  # type: ignore[attr-defined]
+    valid = np.flatnonzero(log.pose_valid)
+    state_t = log.state_t
     if valid.size == 0 or state_t.size == 0:
         raise ValueError("no valid pose or servo state recorded")
     written = []
@@ -132,14 +135,14 @@ def render_run(
         if n <= 0:
             continue
         pick = valid[np.linspace(0, valid.size - 1, n).round().astype(int)]
-        at = np.searchsorted(state_t, log.pose_t[pick]).clip(0, state_t.size - 1)  # type: ignore[attr-defined]
+        at = np.searchsorted(state_t, log.pose_t[pick]).clip(0, state_t.size - 1)
         frames = render_frames(
             emap,
             robot,
             settings,
-            log.pose_position[pick],  # type: ignore[attr-defined]
-            log.pose_quaternion[pick],  # type: ignore[attr-defined]
-            log.state_flippers[at],  # type: ignore[attr-defined]
+            log.pose_position[pick],
+            log.pose_quaternion[pick],
+            log.state_flippers[at],
         )
         if name.endswith(".png"):
             write_strip(frames, out / name)
