@@ -197,7 +197,7 @@ def run_demo(
     blamed = host_stalls_at_stop(run_log, t0, stalls)
     if blamed:
         log.warning(
-            "the run stopped on a timeout while the host froze (every process stalled: %s); "
+            "the run stopped on a timeout while the host froze (a CPU ran none of its processes: %s); "
             "the follower stopped the robot as it must",
             ", ".join(f"{1e3 * s.duration:.0f} ms at {s.start - t0:.2f} s" for s in blamed),
         )
@@ -352,7 +352,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             f"the host froze; its report is in {out / a['report']}/\n"
         )
     if summary.get("stopped_by_host_stall"):
-        verdict += " (the host froze: every process stalled for tens of ms)"
+        verdict += " (the host froze: a CPU ran none of its processes for tens of ms)"
     sys.stdout.write(
         f"flipper demo: {verdict}: final position error "
         f"{_mm(summary.get('final_position_error'))}, max lateral error "

@@ -2,19 +2,24 @@
 
 Some virtual machines pause every process for tens of milliseconds now and then (the 2-core
 sandbox this project is developed on does, for ~150 ms every two minutes, 25-70 ms at a
-time, idle or loaded). A real-time loop cannot tell such a freeze from a dead sensor: the
-follower sees no pose for more than its 50 ms ``pose_timeout`` and stops the robot, which is
-the right thing to do. To say *why* a run stopped, a tiny separate process sleeps ``period``
-and reports each wake-up that came more than ``threshold`` late: the machine did not run it.
+time, idle or loaded), and a hypervisor can also pause one virtual CPU while the other runs
+(the kernel counts it as *steal* time in ``/proc/stat``). A real-time loop cannot tell such
+a freeze from a dead sensor: the follower sees no pose for more than its 50 ms
+``pose_timeout`` and stops the robot, which is the right thing to do. To say *why* a run
+stopped, tiny separate processes, one pinned to each CPU this process may run on, sleep
+``period`` and report each wake-up that came more than ``threshold`` late: that CPU did not
+run them.
 
-``python -m shared.host_stalls [--period S] [--threshold S]`` prints one line per stall,
-``<start> <duration>`` in seconds of ``time.monotonic()`` (one clock for every process on a
-Linux host), until it is killed. :class:`HostStallWatch` runs it and collects the lines.
+``python -m shared.host_stalls [--period S] [--threshold S] [--cpu N]`` prints one line per
+stall, ``<start> <duration>`` in seconds of ``time.monotonic()`` (one clock for every
+process on a Linux host), until it is killed. :class:`HostStallWatch` runs one per CPU and
+collects the lines.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 import threading
@@ -31,10 +36,12 @@ READY_LINE = "ready"
 
 @dataclass(frozen=True)
 class Stall:
-    """The host did not run the witness from ``start`` for ``duration`` s (monotonic clock)."""
+    """The host did not run the witness from ``start`` for ``duration`` s (monotonic clock);
+    ``cpu``: the CPU the witness was pinned to (None: not pinned)."""
 
     start: float
     duration: float
+    cpu: int | None = None
 
     @property
     def end(self) -> float:
@@ -48,65 +55,98 @@ def stalls_overlapping(stalls: Sequence[Stall], t0: float, t1: float) -> list[St
     return [s for s in stalls if s.start <= t1 and s.end >= t0]
 
 
-def parse_line(line: str) -> Stall:
-    """One witness line ``<start> <duration>`` as a :class:`Stall`; ValueError if malformed."""
+def parse_line(line: str, cpu: int | None = None) -> Stall:
+    """One witness line ``<start> <duration>`` (from the witness on ``cpu``) as a
+    :class:`Stall`; ValueError if malformed."""
     parts = line.split()
     if len(parts) != 2:
         raise ValueError(f"host stall line {line!r}: expected '<start> <duration>'")
     start, duration = float(parts[0]), float(parts[1])
     if not duration >= 0.0:
         raise ValueError(f"host stall line {line!r}: negative duration")
-    return Stall(start, duration)
+    return Stall(start, duration, cpu)
 
 
 class HostStallWatch:
-    """Runs the witness process while the context is open; :meth:`stalls` is what it saw."""
+    """Runs one witness process per CPU (``cpus``; default every CPU this process may run
+    on) while the context is open; :meth:`stalls` is what they saw."""
 
     def __init__(
-        self, period: float = DEFAULT_PERIOD, threshold: float = DEFAULT_THRESHOLD
+        self,
+        period: float = DEFAULT_PERIOD,
+        threshold: float = DEFAULT_THRESHOLD,
+        cpus: Sequence[int] | None = None,
     ) -> None:
         if not 0.0 < period < threshold:
             raise ValueError(f"need 0 < period ({period}) < threshold ({threshold})")
         self.period = period
         self.threshold = threshold
+        self.cpus: list[int] = sorted(os.sched_getaffinity(0)) if cpus is None else list(cpus)
+        if not self.cpus:
+            raise ValueError("no CPU to watch")
         self._stalls: list[Stall] = []
         self._errors: list[str] = []
         self._lock = threading.Lock()
-        self._ready = threading.Event()
-        self._proc: subprocess.Popen[str] | None = None
-        self._reader: threading.Thread | None = None
+        self._ready: list[threading.Event] = []
+        self._procs: list[subprocess.Popen[str]] = []
+        self._readers: list[threading.Thread] = []
 
     def __enter__(self) -> HostStallWatch:
-        self._proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "shared.host_stalls",
-                "--period",
-                repr(self.period),
-                "--threshold",
-                repr(self.threshold),
-            ],
-            stdout=subprocess.PIPE,
-            stdin=subprocess.DEVNULL,
-            text=True,
-        )
-        self._reader = threading.Thread(target=self._read, name="host-stalls", daemon=True)
-        self._reader.start()
-        if not self._ready.wait(10.0):
+        try:
+            for cpu in self.cpus:
+                proc = subprocess.Popen(
+                    [
+                        sys.executable,
+                        "-m",
+                        "shared.host_stalls",
+                        "--period",
+                        repr(self.period),
+                        "--threshold",
+                        repr(self.threshold),
+                        "--cpu",
+                        str(cpu),
+                    ],
+                    stdout=subprocess.PIPE,
+                    stdin=subprocess.DEVNULL,
+                    text=True,
+                )
+                self._procs.append(proc)
+                ready = threading.Event()
+                self._ready.append(ready)
+                reader = threading.Thread(
+                    target=self._read,
+                    args=(proc, cpu, ready),
+                    name=f"host-stalls-{cpu}",
+                    daemon=True,
+                )
+                reader.start()
+                self._readers.append(reader)
+            deadline = time.monotonic() + 10.0
+            for cpu, ready, proc in zip(self.cpus, self._ready, self._procs, strict=True):
+                if not ready.wait(max(0.0, deadline - time.monotonic())):
+                    raise RuntimeError(
+                        f"the host stall witness on CPU {cpu} did not start within 10 s"
+                        f" (exit code {proc.poll()})"
+                    )
+        except BaseException:
             self.__exit__(None, None, None)
-            raise RuntimeError("the host stall witness did not start within 10 s")
+            raise
         return self
 
-    def _read(self) -> None:
-        assert self._proc is not None and self._proc.stdout is not None
-        for raw in self._proc.stdout:
+    @property
+    def pids(self) -> list[int]:
+        """The witness processes' pids, in the order of :attr:`cpus`."""
+        return [p.pid for p in self._procs]
+
+    def _read(self, proc: subprocess.Popen[str], cpu: int, ready: threading.Event) -> None:
+        assert proc.stdout is not None
+        for raw in proc.stdout:
             line = raw.strip()
             if line == READY_LINE:
-                self._ready.set()
+                ready.set()
                 continue
             try:
-                stall = parse_line(line)
+                stall = parse_line(line, cpu)
             except ValueError as exc:
                 with self._lock:
                     self._errors.append(str(exc))
@@ -120,22 +160,23 @@ class HostStallWatch:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        if self._proc is not None:
-            self._proc.terminate()
+        for proc in self._procs:
+            proc.terminate()
+        for proc in self._procs:
             try:
-                self._proc.wait(5.0)
+                proc.wait(5.0)
             except subprocess.TimeoutExpired:
-                self._proc.kill()
-                self._proc.wait()
-        if self._reader is not None:
-            self._reader.join(5.0)
+                proc.kill()
+                proc.wait()
+        for reader in self._readers:
+            reader.join(5.0)
 
     def stalls(self) -> list[Stall]:
-        """Every stall seen so far, oldest first."""
+        """Every stall seen so far on any CPU, by start time."""
         with self._lock:
             if self._errors:
                 raise RuntimeError(f"host stall witness: {self._errors[0]}")
-            return list(self._stalls)
+            return sorted(self._stalls, key=lambda s: s.start)
 
 
 def witness(period: float, threshold: float, out: TextIO) -> None:
@@ -159,9 +200,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument(
         "--threshold", type=float, default=DEFAULT_THRESHOLD, help="s late counts as a stall"
     )
+    ap.add_argument("--cpu", type=int, help="pin the witness to this CPU (default: not pinned)")
     args = ap.parse_args(argv)
     if not 0.0 < args.period < args.threshold:
         ap.error("need 0 < --period < --threshold")
+    if args.cpu is not None:
+        allowed = os.sched_getaffinity(0)
+        if args.cpu not in allowed:
+            ap.error(f"--cpu {args.cpu}: this process may run on CPUs {sorted(allowed)} only")
+        os.sched_setaffinity(0, {args.cpu})
     try:
         witness(args.period, args.threshold, sys.stdout)
     except (KeyboardInterrupt, BrokenPipeError):

@@ -44,6 +44,9 @@ COMMANDS = {
     "follower": "flipper-follower",
     "recorder": "flipper-recorder",
 }
+# the follower's pose_timeout with the 2x CI margin (METHOD's 50 ms, on a loaded 2-core VM)
+# unless a test sets its own: the tests of the 50 ms stop itself do
+CI_POSE_TIMEOUT = 0.1  # s
 OUTPUT_ON_FAILURE = 20_000  # characters of the services' output shown when a test fails
 ALL_WITH_RECORDER = (
     "router",
@@ -114,10 +117,13 @@ def stack(
     sections: dict[str, dict[str, Any]] | None = None,
     log_dir: Path | None = None,
 ) -> Iterator[Stack]:
-    """Start ``services`` (router first) on a free port; yields a :class:`Stack`."""
+    """Start ``services`` (router first) on a free port; yields a :class:`Stack`. The
+    follower's ``pose_timeout`` is ``CI_POSE_TIMEOUT`` unless ``sections`` or ``env`` set it."""
     port = free_port()
     tls = (env or {}).get("FLIPPER_SECURITY__MODE") == "mtls"
-    full_env = local_env(port, tls=tls, **(sections or {}))
+    sections = dict(sections or {})
+    sections["follower"] = {"pose_timeout": CI_POSE_TIMEOUT, **sections.get("follower", {})}
+    full_env = local_env(port, tls=tls, **sections)
     full_env.update(env or {})
     spec = LaunchSpec(
         services=[ServiceSpec(name=n, command=[COMMANDS[n]]) for n in services],

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -17,6 +19,7 @@ from shared.host_stalls import HostStallWatch, Stall, parse_line, stalls_overlap
 
 def test_parse_line() -> None:
     assert parse_line("12.5 0.031\n") == Stall(12.5, 0.031)
+    assert parse_line("12.5 0.031", cpu=1) == Stall(12.5, 0.031, 1)
     for bad in ("", "1.0", "1 2 3", "a 0.1", "1.0 -0.5"):
         with pytest.raises(ValueError):
             parse_line(bad)
@@ -40,15 +43,19 @@ def test_overlapping_matches_brute_force() -> None:
 
 
 def test_watch_sees_its_witness_stopped() -> None:
-    """SIGSTOP the witness for 150 ms: it reports one stall of about that length."""
+    """SIGSTOP the witness on one CPU for 150 ms: it reports one stall of about that length,
+    on that CPU; the others report none that long."""
     with HostStallWatch(period=0.002, threshold=0.03) as watch:
-        assert watch._proc is not None
+        assert watch.cpus == sorted(os.sched_getaffinity(0))
+        for pid, cpu in zip(watch.pids, watch.cpus, strict=True):
+            assert os.sched_getaffinity(pid) == {cpu}
+        stopped_cpu, pid = watch.cpus[-1], watch.pids[-1]
         time.sleep(0.2)
         before = [s for s in watch.stalls() if s.duration > 0.1]
         t_stop = time.monotonic()
-        os.kill(watch._proc.pid, signal.SIGSTOP)
+        os.kill(pid, signal.SIGSTOP)
         time.sleep(0.15)
-        os.kill(watch._proc.pid, signal.SIGCONT)
+        os.kill(pid, signal.SIGCONT)
         deadline = time.monotonic() + 5
         while time.monotonic() < deadline:
             big = [s for s in watch.stalls() if s.duration > 0.1]
@@ -57,13 +64,27 @@ def test_watch_sees_its_witness_stopped() -> None:
             time.sleep(0.01)
     new = [s for s in big if s not in before]
     assert len(new) == 1, watch.stalls()
+    assert new[0].cpu == stopped_cpu
     assert 0.14 <= new[0].duration <= 0.6
     assert new[0].start <= t_stop + 0.01 and new[0].end >= t_stop + 0.15
+
+
+def test_witness_refuses_a_cpu_it_may_not_run_on() -> None:
+    bad = max(os.sched_getaffinity(0)) + 1
+    r = subprocess.run(
+        [sys.executable, "-m", "shared.host_stalls", "--cpu", str(bad)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert r.returncode == 2 and f"--cpu {bad}" in r.stderr, r.stderr
 
 
 def test_watch_rejects_bad_parameters() -> None:
     with pytest.raises(ValueError):
         HostStallWatch(period=0.05, threshold=0.02)
+    with pytest.raises(ValueError):
+        HostStallWatch(cpus=[])
 
 
 def _log(t: list[float], state: list[str], reason: list[str | None]) -> SimpleNamespace:

@@ -40,7 +40,7 @@ def test_crosses_in_closed_loop(scenario: str, wire: bool, tmp_path: Path) -> No
         extra_env=POSE_TIMEOUT_WITH_MARGIN,
     )
     for earlier in summary.get("earlier_attempts", []):
-        # a host freeze (every process stalled, seen by an independent witness) stopped an
+        # a host freeze (a CPU ran none of its processes, seen by independent witnesses) stopped an
         # earlier attempt on a timeout, as it must; that attempt's report is kept
         assert (tmp_path / earlier["report"] / "summary.json").exists()
         assert earlier["host_stalls"] and earlier["stop_reasons"], earlier

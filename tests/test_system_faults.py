@@ -43,7 +43,8 @@ MARGIN = 2.0
 POSE_STALE_DEADLINE = 0.100  # s, issue 3
 WATCHDOG_DEADLINE = 0.150  # s
 STOP_DEADLINE = 0.100  # s: "at once" = within a control period plus transport, generously
-SECTIONS = {"mapper": {"map": MAP}, "sim": {"map": MAP}}
+# METHOD's own 50 ms pose_timeout (not the harness's CI margin): its stop is tested here
+SECTIONS = {"mapper": {"map": MAP}, "sim": {"map": MAP}, "follower": {"pose_timeout": 0.05}}
 
 
 def _latest(col: Collector, kind):  # type: ignore[no-untyped-def]

@@ -53,12 +53,11 @@ pytestmark = [pytest.mark.slow, pytest.mark.realtime, pytest.mark.xdist_group("r
 MARGIN = 2.0
 STOP_DEADLINE = 0.150  # s: a robot stopped within 150 ms of losing what drives it
 SPEED_EPS = 0.005  # m/s: "not moving"
-# pose_timeout with the 2x CI margin: these runs test other faults, and this 2-core VM
-# sometimes delays a pose past 50 ms (the 50 ms stop itself is test_system_faults')
+# (the follower's pose_timeout is the harness's CI margin, CI_POSE_TIMEOUT)
 SECTIONS = {
     "mapper": {"map": "flat"},
     "sim": {"map": "flat"},
-    "follower": {"plan_timeout": 3.0, "pose_timeout": 0.1},
+    "follower": {"plan_timeout": 3.0},
 }
 
 

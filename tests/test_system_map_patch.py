@@ -30,11 +30,11 @@ from tests.system_harness import (
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime, pytest.mark.xdist_group("realtime")]
 
-# pose_timeout with the 2x CI margin (the 50 ms stop is tested in test_system_faults)
+# (the follower's pose_timeout is the harness's CI margin, CI_POSE_TIMEOUT)
 SECTIONS = {
     "mapper": {"map": "flat"},
     "sim": {"map": "flat"},
-    "follower": {"plan_timeout": 60.0, "pose_timeout": 0.1},
+    "follower": {"plan_timeout": 60.0},
 }
 BOX_AHEAD = (0.45, 0.55)  # m along +x from the run's start
 BASE_LENGTH = 0.145  # m, the built-in robot's S2 -> S1

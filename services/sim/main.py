@@ -49,6 +49,8 @@ log = logging.getLogger("flipper.sim")
 
 SWITCH_INTERVAL = 0.0005  # s: Python's thread switch interval in the world (default 5 ms)
 MAX_STEP = 0.05  # s: the most world time one step integrates (a slower step lags real time)
+LATE_WARN_PERIODS = 2  # clock periods late: logged (evidence for a pose gap downstream)
+LATE_RESYNC_PERIODS = 5  # clock periods late: the clock re-synchronises (frames skipped)
 
 
 def _rotvec_matrix(v: np.ndarray) -> np.ndarray:
@@ -240,15 +242,18 @@ def _publish_on_ticks(
         if wait > 0:
             if ctx.stop.wait(wait):
                 return
-        elif wait < -5 * dt:
+        elif wait < -LATE_WARN_PERIODS * dt:
+            resync = wait < -LATE_RESYNC_PERIODS * dt
             log_limited(
                 ctx.log,
                 "clock",
                 logging.WARNING,
-                "sim clock %.1f ms late; re-synchronising",
+                "sim clock %.1f ms late%s",
                 -1e3 * wait,
+                "; re-synchronising" if resync else "",
             )
-            t0 = time.monotonic() - k * dt
+            if resync:
+                t0 = time.monotonic() - k * dt
         now = time.monotonic()
         with state.lock:
             position, quat, lost = state.position, state.quat, state.lost
