@@ -197,8 +197,8 @@ def run_demo(
     blamed = host_stalls_at_stop(run_log, t0, stalls)
     if blamed:
         log.warning(
-            "the run stopped on a timeout while the host froze (a CPU ran none of its processes: %s); "
-            "the follower stopped the robot as it must",
+            "the run stopped on a timeout while the host froze (a CPU ran none of its "
+            "processes: %s); the follower stopped the robot as it must",
             ", ".join(f"{1e3 * s.duration:.0f} ms at {s.start - t0:.2f} s" for s in blamed),
         )
     summary = write_run_report(
