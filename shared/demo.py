@@ -159,7 +159,7 @@ def run_demo(
     t_begin = time.monotonic()
     with (
         HostStallWatch() as host,
-        Launcher(spec, cfg_path, env=env, log_dir=out / "logs", out=_ServiceLog()) as launcher,
+        Launcher(spec, cfg_path, env=env, log_dir=out / "logs", out=ServiceLog()) as launcher,
     ):
         cfg = launcher.cfg
         keys = Keys(cfg.zenoh.prefix)
@@ -303,7 +303,7 @@ def run_demo_retrying(
     return summary
 
 
-class _ServiceLog:
+class ServiceLog:
     """Where the services' prefixed output goes during the demo: the log, at debug level."""
 
     def write(self, text: str) -> int:

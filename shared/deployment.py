@@ -335,8 +335,39 @@ class RecorderConfig(_Section):
     tail: float = Field(1.0, ge=0, description="s recorded after the run's done / stopped")
 
 
+MAX_SIM_SPEED = 20.0  # simulated s per wall s: beyond this no 100 Hz stack keeps up here
+
+
+class TimeSettings(_Section):
+    """The clock every service's timers run on (METHOD section 8, ``shared.clock``)."""
+
+    source: Literal["monotonic", "sim"] = Field(
+        "monotonic",
+        description='"sim": the world publishes sim/clock and every timer runs on it',
+    )
+    speed: float = Field(
+        1.0,
+        gt=0,
+        le=MAX_SIM_SPEED,
+        description="source sim: the world's pace, simulated s per wall s (> 1: faster)",
+    )
+    start_timeout: float = Field(
+        30.0, gt=0, description="source sim: wall s a service waits for the first sim/clock"
+    )
+    lockstep: bool = Field(
+        False,
+        description="source sim: the world steps on only once the servo command answering its"
+        " last mocap frame arrived (while the loop is closed): runs independent of how fast"
+        " the services are, as PX4's lockstep simulation",
+    )
+    lockstep_timeout: float = Field(
+        0.5, gt=0, description="lockstep: wall s the world waits for an answer, then steps on"
+    )
+
+
 class DeploymentConfig(_Section):
     zenoh: ZenohSettings = ZenohSettings()
+    time: TimeSettings = TimeSettings()
     security: SecuritySettings = SecuritySettings()
     mapper: MapperConfig = MapperConfig()
     planner: PlannerServiceConfig = PlannerServiceConfig()
@@ -345,6 +376,38 @@ class DeploymentConfig(_Section):
     servo_driver: ServoDriverConfig = ServoDriverConfig()
     sim: SimConfig = SimConfig()
     recorder: RecorderConfig = RecorderConfig()
+
+    @model_validator(mode="after")
+    def _sim_time_only_in_simulation(self) -> DeploymentConfig:
+        t = self.time
+        if t.source == "monotonic":
+            if t.speed != 1.0 or t.lockstep:
+                what = f"time.speed {t.speed:g}" if t.speed != 1.0 else "time.lockstep"
+                raise ValueError(
+                    f'{what} needs time.source = "sim": a world sped up or held under '
+                    "wall-clock services is not a simulation of anything"
+                )
+            return self
+        wall = [
+            f"{name} ({why})"
+            for name, bad, why in (
+                ("sim.wire", self.sim.wire, "the wire protocols' emulators run on wall time"),
+                (
+                    f"servo_driver.backend {self.servo_driver.backend}",
+                    self.servo_driver.backend != "sim",
+                    "real servos run on wall time",
+                ),
+                (
+                    f"tracker_bridge.source {self.tracker_bridge.source}",
+                    self.tracker_bridge.source != "sim",
+                    "only the simulated world's mocap is on its clock",
+                ),
+            )
+            if bad
+        ]
+        if wall:
+            raise ValueError(f'time.source = "sim" cannot run with {"; ".join(wall)}')
+        return self
 
     @model_validator(mode="after")
     def _secure_topology(self) -> DeploymentConfig:

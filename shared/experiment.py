@@ -41,6 +41,8 @@ from typing import Any
 
 import numpy as np
 
+from shared.deployment import MAX_SIM_SPEED
+
 RUN_END = 0.687  # m ahead of the start (METHOD section 7)
 KINDS = ("step", "ramp", "iramp")
 ANGLES = tuple(range(0, 50, 5))
@@ -52,6 +54,10 @@ PAPER_TABLE: dict[str, dict[int, int | None]] = {
     "iramp": {0: 1, 5: 1, 10: 1, 15: 1, 20: 1, 25: 0, 30: 0, 35: 0, 40: None, 45: None},
 }
 VARIANTS = ("planned", "baseline")
+# lockstep: the follower's control law, the servo driver's core and the world in one process
+# on the world's clock; stack: every service as its own process on sim/clock (METHOD 8)
+ENGINES = ("lockstep", "stack")
+CPUS = os.cpu_count() or 1
 
 
 class ExperimentError(ValueError):
@@ -107,6 +113,14 @@ class Settings:
     planner: dict[str, Any] = field(default_factory=dict)
     follower: dict[str, Any] = field(default_factory=dict)
     sim: dict[str, Any] = field(default_factory=dict)
+    engine: str = "lockstep"  # ENGINES: in-process on the world's clock, or the services
+    speed: float = 10.0  # engine stack: the world's pace at most (simulated s per wall s)
+
+    def __post_init__(self) -> None:
+        if self.engine not in ENGINES:
+            raise ExperimentError(f"engine {self.engine!r}: one of {', '.join(ENGINES)}")
+        if not 0 < self.speed <= MAX_SIM_SPEED:
+            raise ExperimentError(f"speed {self.speed:g}: must be in (0, {MAX_SIM_SPEED:g}]")
 
     def key(self) -> str:
         text = json.dumps(asdict(self), sort_keys=True)
@@ -211,14 +225,16 @@ def _run(
     offset: tuple[float, float],
     settings: Settings,
     seed: int,
+    logs: Path,
 ) -> tuple[dict[str, Any], Any]:
-    """One closed-loop run; (its JSON-ready result, its RunLog)."""
+    """One closed-loop run; (its JSON-ready result, its RunLog). ``logs``: where the stack
+    engine's services write their logs."""
     from services.sim.lockstep import OUTCOME_DONE, OUTCOME_ROLLOVER, run_lockstep
     from services.sim.main import Mocap
     from services.sim.mjcf import physics_settings
     from services.sim.mujoco_world import MujocoWorld
     from shared.deployment import FollowerConfig, SimConfig
-    from shared.kinematics import FLIPPER_NAMES, PITCH, ROLL, YAW
+    from shared.kinematics import FLIPPER_NAMES, FLIPPERS, PITCH, ROLL, YAW
     from shared.maps import load_map
     from shared.plan_io import dicts_to_configurations
     from shared.pose import wrap_angle
@@ -226,14 +242,33 @@ def _run(
     from shared.run_report import analyse_run, run_summary
 
     robot = load_robot(None)
-    sc = SimConfig(**{**settings.sim, "physics": "mujoco", "friction": friction, "seed": seed})
-    emap = load_map(case.spec, (0.0, 0.0), (settings.goal, 0.0))
+    sim = {**settings.sim, "physics": "mujoco", "friction": friction, "seed": seed}
     q0 = dicts_to_configurations(doc["configurations"][:1])[0]
+    flippers0 = q0[list(FLIPPERS)]
     lateral, yaw = offset
-    world = MujocoWorld(emap, robot, sc, physics_settings(sc), 0.0, lateral, yaw, q0[6:10])
-    mocap = Mocap(sc.mocap_noise_position, sc.mocap_noise_angle, sc.mocap_latency, seed)
-    fc = FollowerConfig(**settings.follower)
-    r = run_lockstep(doc, world, robot, fc, rate=sc.rate, mocap=mocap, max_time=settings.max_time)
+    if settings.engine == "stack":
+        from shared.stack_run import as_run_result, run_plan_on_stack
+
+        stack_run = run_plan_on_stack(
+            doc,
+            map_spec=case.spec,
+            map_goal=settings.goal,
+            sim={**sim, "start": [0.0, lateral, yaw], "start_flippers": list(flippers0)},
+            follower=settings.follower,
+            speed=settings.speed,
+            logs=logs,
+            max_time=settings.max_time,
+        )
+        r = as_run_result(stack_run, robot)
+    else:
+        sc = SimConfig(**sim)
+        emap = load_map(case.spec, (0.0, 0.0), (settings.goal, 0.0))
+        world = MujocoWorld(emap, robot, sc, physics_settings(sc), 0.0, lateral, yaw, flippers0)
+        mocap = Mocap(sc.mocap_noise_position, sc.mocap_noise_angle, sc.mocap_latency, seed)
+        fc = FollowerConfig(**settings.follower)
+        r = run_lockstep(
+            doc, world, robot, fc, rate=sc.rate, mocap=mocap, max_time=settings.max_time
+        )
     summary = run_summary(doc, r.log, robot)
     a = analyse_run(doc, r.log, robot)
     last = dicts_to_configurations(doc["configurations"][-1:])[0]
@@ -252,6 +287,7 @@ def _run(
     }
     result = {
         "case": case.spec,
+        "engine": settings.engine,
         "friction": friction,
         "start_offset": {"lateral": lateral, "yaw": yaw},
         "seed": seed,
@@ -316,7 +352,8 @@ def _run_job(
     )
     lateral, yaw = (float(v) for v in offsets[job.k])
     seed = settings.seed * 1000 + job.k
-    result, log = _run(doc, job.case, job.friction, (lateral, yaw), settings, seed)
+    logs = job.path(out).with_name(job.path(out).stem + "-logs")
+    result, log = _run(doc, job.case, job.friction, (lateral, yaw), settings, seed, logs)
     result.update({"variant": job.variant, "start": job.k, "settings": settings.key()})
     if report:
         from services.sim.mjcf import physics_settings
@@ -380,6 +417,11 @@ def run_experiment(
     """Every run of the experiment (those already in ``out`` are read, not run again), and the
     tables written. ``progress(text)`` is told about each run as it ends."""
     say = progress or (lambda text: None)
+    if settings.engine == "stack" and jobs != 1:
+        raise ExperimentError(
+            f"--jobs {jobs}: the stack engine runs one stack at a time (each is seven 100 Hz"
+            " processes; two do not fit on this machine's cores)"
+        )
     out.mkdir(parents=True, exist_ok=True)
     marker = out / "settings.json"
     if marker.is_file():
@@ -727,7 +769,12 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
             seed=args.seed,
             planner=planner,
             max_time=args.max_time,
+            engine=args.engine,
+            speed=args.speed,
         )
+        jobs = args.jobs if args.jobs is not None else (1 if args.engine == "stack" else CPUS)
+        if jobs < 1:
+            raise ExperimentError(f"--jobs must be at least 1, got {jobs}")
         from shared.maps import load_map
 
         for c in cases:
@@ -742,7 +789,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
 
     t0 = time.monotonic()
     try:
-        results = run_experiment(cases, frictions, settings, args.out, jobs=args.jobs, progress=say)
+        results = run_experiment(cases, frictions, settings, args.out, jobs=jobs, progress=say)
     except ExperimentError as exc:
         sys.stderr.write(f"{prog}: error: {exc}\n")
         return 2
@@ -770,7 +817,25 @@ def add_experiment_command(sub: Any) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the starts and the mocap noise")
     p.add_argument("--planner-config", type=Path, help="TOML of planner settings")
     p.add_argument("--max-time", type=float, default=90.0, help="s of world time per run")
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="runs at a time")
+    p.add_argument(
+        "--engine",
+        choices=ENGINES,
+        default="lockstep",
+        help="lockstep: the follower's control law and the world in one process on the world's"
+        " clock (default); stack: every service as its own process on sim/clock",
+    )
+    p.add_argument(
+        "--speed",
+        type=float,
+        default=10.0,
+        help="--engine stack: the world's pace at most, simulated s per wall s (default 10;"
+        " in lockstep the services' answers set it)",
+    )
+    p.add_argument(
+        "--jobs",
+        type=int,
+        help=f"runs at a time (default: {CPUS} with lockstep; the stack engine runs one)",
+    )
     p.add_argument("--out", type=Path, required=True, help="output folder (resumable)")
     p.set_defaults(func=_cmd_experiment)
 

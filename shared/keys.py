@@ -72,6 +72,10 @@ class Keys:
     def sim_joints_state(self) -> str:
         return self._k("sim/joints/state")
 
+    @property
+    def sim_clock(self) -> str:
+        return self._k("sim/clock")
+
     def alive(self, name: str) -> str:
         """Liveliness token of service ``name`` (``router``, ``mapper``, ...)."""
         return self._k(f"alive/{name}")

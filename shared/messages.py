@@ -370,6 +370,11 @@ class SimJointsCommand(Message):
     beta_l: float
     beta_r: float
     torque_enabled: bool = True
+    pose_source_stamp: float | None = Field(
+        None,
+        description="the source_stamp of the pose the last servo command answered (the "
+        "world's lockstep waits for it, [time] lockstep)",
+    )
 
 
 class SimJointsState(Message):
@@ -383,6 +388,15 @@ class SimJointsState(Message):
     beta_l: float
     beta_r: float
     currents: tuple[float, float, float, float, float, float] = (0.0,) * 6
+
+
+class SimClockTick(Message):
+    """``sim/clock``: the simulated world's time, published once per world step when
+    ``[time] source = "sim"`` (METHOD section 8); every service's timers run on it."""
+
+    SCHEMA: ClassVar[str] = "flipper.sim_clock/1"
+    time: float = Field(ge=0, description="s of simulated time since the world started")
+    speed: float = Field(gt=0, description="the world's pace: simulated s per wall s")
 
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (
@@ -402,4 +416,5 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     FollowerStatus,
     SimJointsCommand,
     SimJointsState,
+    SimClockTick,
 )

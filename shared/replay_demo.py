@@ -41,11 +41,11 @@ def run_replay_demo(bag: Path, out: Path, *, duration: float | None = None) -> d
         ]
     )
     out.mkdir(parents=True, exist_ok=True)
-    from shared.demo import RunRecorder, _ServiceLog
+    from shared.demo import RunRecorder, ServiceLog
 
     poses: list[tuple[float, Pose]] = []
     rates: list[float] = []
-    launcher = Launcher(spec, None, env=env, out=_ServiceLog(), log_dir=out / "logs")
+    launcher = Launcher(spec, None, env=env, out=ServiceLog(), log_dir=out / "logs")
     # record before the bridge starts so the first frames are kept
     with launcher, client_session(launcher.cfg) as session:
         rec = RunRecorder(session, launcher.keys)

@@ -147,7 +147,10 @@ DATA_KEYS = (
     "follower/status",
     "follower/plan",
 )
-SIM_KEYS = ("sim/mocap", "sim/joints/command", "sim/joints/state")
+SIM_KEYS = ("sim/mocap", "sim/joints/command", "sim/joints/state", "sim/clock")
+# ``[time] source = "sim"``: every service but the router runs its timers on the world's
+# clock (shared.service.run_service subscribes it)
+CLOCK = ("sim/clock",)
 READ_QUERY_KEYS = ("plan", "map/elevation", "map/inflated")
 EXECUTE_KEYS = ("follower/execute",)
 
@@ -179,9 +182,15 @@ SERVICE_USE: dict[str, Use] = {
         puts=("map/elevation", "map/inflated"),
         answers=("map/elevation", "map/inflated"),
         subscribes=("map/patch",),
+        sim_subscribes=CLOCK,
     ),
-    "planner": Use(answers=("plan",), subscribes=("map/inflated",), queries=("map/inflated",)),
-    "tracker_bridge": Use(puts=("tracker/pose",), sim_subscribes=("sim/mocap",)),
+    "planner": Use(
+        answers=("plan",),
+        subscribes=("map/inflated",),
+        queries=("map/inflated",),
+        sim_subscribes=CLOCK,
+    ),
+    "tracker_bridge": Use(puts=("tracker/pose",), sim_subscribes=("sim/mocap", *CLOCK)),
     "follower": Use(
         # follower/stop: the follower may stop itself (the contract); it does not today
         puts=("servo/command", "follower/status", "follower/stop", "follower/plan"),
@@ -189,14 +198,18 @@ SERVICE_USE: dict[str, Use] = {
         queries=("plan", "map/elevation"),
         answers=("follower/execute",),
         reads_liveliness=True,  # stop_on_link_loss
+        sim_subscribes=CLOCK,
     ),
     "servo_driver": Use(
         puts=("servo/state",),
         subscribes=("servo/command",),
         sim_puts=("sim/joints/command",),
-        sim_subscribes=("sim/joints/state",),
+        sim_subscribes=("sim/joints/state", *CLOCK),
     ),
-    "sim": Use(sim_puts=("sim/mocap", "sim/joints/state"), sim_subscribes=("sim/joints/command",)),
+    "sim": Use(
+        sim_puts=("sim/mocap", "sim/joints/state", "sim/clock"),
+        sim_subscribes=("sim/joints/command",),
+    ),
     # every data key of the contract, and the sim's where they exist
     "recorder": Use(subscribes=DATA_KEYS, sim_subscribes=SIM_KEYS),
     # flipper execute/stop/status/map patch, the launcher (liveliness), flipper demo's

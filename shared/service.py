@@ -32,12 +32,14 @@ from typing import Any
 
 import zenoh
 
+from shared.clock import MONOTONIC, Clock, ManualClock, SimClock
 from shared.codec import set_max_message_bytes
 from shared.deployment import (
     OPERATOR,
     SERVICE_NAMES,
     DeploymentConfig,
     DeploymentError,
+    is_simulated,
     load_deployment,
 )
 from shared.keys import Keys
@@ -256,6 +258,9 @@ class ServiceContext:
     log: logging.Logger
     token: Any = None
     gc_log: GcPauseLog | None = None
+    # what every timer runs on (``[time] source``): MONOTONIC, the world's SimClock, or in
+    # the simulated world itself the ManualClock it sets
+    clock: Clock = MONOTONIC
 
     def ready(self) -> None:
         """Declare the liveliness token ``<prefix>/alive/<name>``: the service is serving.
@@ -334,12 +339,15 @@ def run_service(
             session.info.zid(),
             f", {cfg.security.mode} as {name}" if cfg.security.mode != "none" else "",
         )
-        ctx = ServiceContext(name, cfg, keys, session, stop, log, gc_log=gc_log)
+        clock, clock_sub = _service_clock(name, cfg, keys, session, stop, log)
+        ctx = ServiceContext(name, cfg, keys, session, stop, log, gc_log=gc_log, clock=clock)
         try:
             body(ctx)
         finally:
             if ctx.token is not None:
                 ctx.token.undeclare()
+            if clock_sub is not None:
+                clock_sub.undeclare()
     except StartupError as exc:
         log.error("cannot start: %s", exc)
         code = EXIT_RUNTIME
@@ -351,6 +359,61 @@ def run_service(
         session.close()
         log.info("stopped (longest garbage collection %.1f ms)", gc_log.longest * 1e3)
     return code
+
+
+class _StrayClock:
+    """Warns (once) that ``sim/clock`` is published while this service's timers run on the
+    monotonic clock: the deployment's services disagree on ``[time] source``."""
+
+    def __init__(self, log: logging.Logger) -> None:
+        self._log = log
+        self._warned = False
+
+    def callback(self, sample: zenoh.Sample) -> None:
+        if not self._warned:
+            self._warned = True
+            self._log.warning(
+                "sim/clock is published but this service runs on the monotonic clock: set [time]"
+                ' source = "sim" for every service of the deployment, or for none'
+            )
+
+
+def _service_clock(
+    name: str,
+    cfg: DeploymentConfig,
+    keys: Keys,
+    session: zenoh.Session,
+    stop: threading.Event,
+    log: logging.Logger,
+) -> tuple[Clock, Any]:
+    """The clock of service ``name``'s timers, and the subscriber feeding it (or None).
+
+    ``[time] source = "sim"``: the simulated world sets its own ManualClock; every other
+    service (the router has no timers) waits up to ``start_timeout`` for the world's first
+    ``sim/clock`` tick (StartupError if none comes). On the monotonic clock a simulated
+    deployment's services watch ``sim/clock`` only to warn of a world on another clock.
+    """
+    if name == "router":
+        return MONOTONIC, None
+    sim_time = cfg.time.source == "sim"
+    if name == "sim":
+        return (ManualClock() if sim_time else MONOTONIC), None
+    if not sim_time:
+        if not is_simulated(cfg):
+            return MONOTONIC, None
+        return MONOTONIC, session.declare_subscriber(keys.sim_clock, _StrayClock(log).callback)
+    clock = SimClock()
+    sub = session.declare_subscriber(keys.sim_clock, clock.callback)
+    if not clock.wait_started(cfg.time.start_timeout, stop):
+        sub.undeclare()
+        if stop.is_set():
+            raise StartupError("stopped while waiting for the simulated world's clock")
+        raise StartupError(
+            f"no sim/clock tick within {cfg.time.start_timeout:g} s: is the simulated world"
+            ' running, with [time] source = "sim"?'
+        )
+    log.info("timers on the simulated world's clock (at %.3f s)", clock.now())
+    return clock, sub
 
 
 def main_of(
@@ -385,7 +448,7 @@ def main_of(
 
 @dataclass(frozen=True)
 class Received:
-    """A payload and when it arrived (this host's monotonic clock, s)."""
+    """A payload and when it arrived (s, on the receiver's clock: ``shared.clock``)."""
 
     payload: bytes
     t: float
@@ -393,16 +456,18 @@ class Received:
 
 
 class LatestValue:
-    """A one-slot, latest-value holder fed by a Zenoh subscriber callback."""
+    """A one-slot, latest-value holder fed by a Zenoh subscriber callback; arrival times and
+    waits on ``clock`` (this host's monotonic clock unless told)."""
 
-    def __init__(self) -> None:
+    def __init__(self, clock: Clock = MONOTONIC) -> None:
         self._cond = threading.Condition()
         self._latest: Received | None = None
         self._count = 0
+        self._clock = clock
 
     def callback(self, sample: zenoh.Sample) -> None:
         data = sample.payload.to_bytes()
-        t = time.monotonic()
+        t = self._clock.now()
         with self._cond:
             self._count += 1
             self._latest = Received(data, t, self._count)
@@ -412,27 +477,30 @@ class LatestValue:
         with self._cond:
             return self._latest
 
-    def wait_newer(self, count: int, timeout: float) -> Received | None:
-        """The latest value if newer than ``count`` arrives within ``timeout`` s, else None."""
-        deadline = time.monotonic() + timeout
+    def wait_newer(self, count: int, timeout: float, clock: Clock | None = None) -> Received | None:
+        """The latest value if newer than ``count`` arrives within ``timeout`` s of ``clock``
+        (default: the holder's own clock), else None."""
+        clock = self._clock if clock is None else clock
+        deadline = clock.now() + timeout
         with self._cond:
             while self._latest is None or self._latest.count <= count:
-                left = deadline - time.monotonic()
+                left = deadline - clock.now()
                 if left <= 0:
                     return None
-                self._cond.wait(left)
+                self._cond.wait(clock.wall_timeout(left))
             return self._latest
 
 
 class SampleQueue:
     """A bounded FIFO fed by a callback; when full the oldest is dropped (and counted)."""
 
-    def __init__(self, size: int = 64) -> None:
+    def __init__(self, size: int = 64, clock: Clock = MONOTONIC) -> None:
         import collections
 
         self._cond = threading.Condition()
         self._items: collections.deque[Received] = collections.deque(maxlen=size)
         self._count = 0
+        self._clock = clock
         self.dropped = 0
 
     def callback(self, sample: zenoh.Sample) -> None:
@@ -441,17 +509,18 @@ class SampleQueue:
             self._count += 1
             if len(self._items) == self._items.maxlen:
                 self.dropped += 1
-            self._items.append(Received(data, time.monotonic(), self._count))
+            self._items.append(Received(data, self._clock.now(), self._count))
             self._cond.notify_all()
 
     def get(self, timeout: float) -> Received | None:
-        deadline = time.monotonic() + timeout
+        clock = self._clock
+        deadline = clock.now() + timeout
         with self._cond:
             while not self._items:
-                left = deadline - time.monotonic()
+                left = deadline - clock.now()
                 if left <= 0:
                     return None
-                self._cond.wait(left)
+                self._cond.wait(clock.wall_timeout(left))
             return self._items.popleft()
 
 

@@ -36,6 +36,7 @@ KEYS: list[tuple[str, str, str, str]] = [
     ("sim/mocap", "Pose", "put, 100 Hz (sim only)", "sim"),
     ("sim/joints/command", "SimJointsCommand", "put (sim only)", "servo driver (sim backend)"),
     ("sim/joints/state", "SimJointsState", "put, 100 Hz (sim only)", "sim"),
+    ("sim/clock", "SimClockTick", "put, every world step (sim time only)", "sim"),
     ("alive/<name>", "liveliness token", "declared while up", "every service"),
 ]
 

@@ -159,3 +159,12 @@ def test_each_disagreement_with_the_paper_gets_a_sentence() -> None:
     assert "3 of 3 runs stalled at s = 0.445 m" in why[0]
     assert why[1].startswith("step 35 deg (the paper's robot failed, here 2/3)")
     assert "2 of 3 simulated runs crossed (peak pitch 29 deg, roll 6 deg)" in why[1]
+
+
+def test_the_stack_engine_runs_one_stack_at_a_time(tmp_path: Path) -> None:
+    with pytest.raises(ExperimentError, match="one stack at a time"):
+        run_experiment(parse_cases("flat"), [0.7], Settings(engine="stack"), tmp_path / "x", jobs=2)
+    with pytest.raises(ExperimentError, match="engine"):
+        Settings(engine="warp")
+    with pytest.raises(ExperimentError, match="speed"):
+        Settings(engine="stack", speed=0.0)

@@ -1,7 +1,8 @@
 """The follower's control law (METHOD section 6) as pure functions: inputs in, outputs out.
 
-No clocks, no I/O: every time is an argument (the receiver's monotonic seconds), every result is
-returned. The Zenoh loop that feeds these functions lives elsewhere; it calls
+No clocks, no I/O: every time is an argument (the receiver's seconds on its clock,
+``shared.clock``), every result is returned. The Zenoh loop that feeds these functions lives
+elsewhere; it calls
 
 - :func:`follow_plan_from_doc` once per plan, :func:`check_start` before starting,
   :func:`initial_state` when the run starts;
@@ -238,7 +239,7 @@ def follow_plan_from_doc(doc: Mapping[str, Any]) -> FollowPlan:
 class PoseSample:
     """One tracked pose converted to the robot frame.
 
-    ``t`` receiver's monotonic time (s); ``origin`` (3,) O = S_middle,2 in the world (m);
+    ``t`` receiver's time (s, its clock); ``origin`` (3,) O = S_middle,2 in the world (m);
     ``yaw``, ``pitch``, ``roll`` (rad, METHOD section 1); ``valid`` False when the tracker lost
     the body (then ``origin`` and the angles are NaN).
     """
@@ -288,7 +289,7 @@ def pose_sample(
 
 @dataclass(frozen=True)
 class ServoSample:
-    """One servo state: ``t`` receiver's monotonic time (s), ``flippers`` (4,) measured
+    """One servo state: ``t`` receiver's time (s, its clock), ``flippers`` (4,) measured
     alpha_l, alpha_r, beta_l, beta_r (rad, METHOD section 1), ``error`` the driver's error text
     (None when all is well)."""
 

@@ -146,10 +146,11 @@ class Follower:
         self.pending: Run | None = None
         self.block: PathBlock | None = None  # set by the map watch, read by the loop
         self.links = LinkWatch(tuple(self.cfg.stop_on_link_loss))
+        self.clock = ctx.clock  # [time] source: every timer of the follower runs on it
         self.maps = LatestValue()
-        self.poses = LatestValue()
-        self.servo = LatestValue()
-        self.stops = SampleQueue(16)
+        self.poses = LatestValue(self.clock)
+        self.servo = LatestValue(self.clock)
+        self.stops = SampleQueue(16, self.clock)
         self._servo_cache: tuple[int, ServoSample | None] = (0, None)
         self.last_pose: PoseSample | None = None
         self.step_times: collections.deque[float] = collections.deque(maxlen=200)
@@ -272,7 +273,7 @@ class Follower:
         pose = self.latest_pose()
         if pose is None or not pose.valid:
             raise _ExecuteError("precondition", "no valid tracked pose")
-        age = time.monotonic() - pose.t
+        age = self.clock.now() - pose.t
         if age > START_POSE_MAX_AGE:
             raise _ExecuteError("precondition", f"the latest pose is {age:.2f} s old")
         why = check_start(plan, pose, self.robot, self.cfg)
@@ -286,7 +287,7 @@ class Follower:
                 "precondition", f"not reachable (stop_on_link_loss): {', '.join(gone)}"
             )
         check, own = check_settings(doc)
-        run = Run(secrets.token_hex(6), plan, initial_state(time.monotonic()), dict(doc), check)
+        run = Run(secrets.token_hex(6), plan, initial_state(self.clock.now()), dict(doc), check)
         if not own:
             log.info(
                 "run %s: the plan has no planner settings; the map watch uses the defaults",
@@ -418,31 +419,33 @@ def _command_message(
     )
 
 
-def _rate(times: collections.deque[float]) -> float:
-    """Events per second over the recent ``times`` (0 when the last is over 0.5 s old)."""
+def _rate(times: collections.deque[float], now: float) -> float:
+    """Events per second over the recent ``times`` (0 when the last is over 0.5 s before
+    ``now``; one clock for all)."""
     if len(times) < 2:
         return 0.0
     span = times[-1] - times[0]
-    if span <= 0 or time.monotonic() - times[-1] > 0.5:
+    if span <= 0 or now - times[-1] > 0.5:
         return 0.0
     return (len(times) - 1) / span
 
 
-def _arrival_rate(arrivals: collections.deque[tuple[float, int]]) -> float:
-    """Arrivals per second over the recent (time, count) pairs (0 when stale)."""
+def _arrival_rate(arrivals: collections.deque[tuple[float, int]], now: float) -> float:
+    """Arrivals per second over the recent (time, count) pairs (0 when stale at ``now``)."""
     if len(arrivals) < 2:
         return 0.0
     (t0, c0), (t1, c1) = arrivals[0], arrivals[-1]
-    if t1 <= t0 or time.monotonic() - t1 > 0.5:
+    if t1 <= t0 or now - t1 > 0.5:
         return 0.0
     return (c1 - c0) / (t1 - t0)
 
 
 def _status(f: Follower, run: Run | None) -> FollowerStatus:
     pose = f.last_pose
+    now = f.clock.now()
     common: dict[str, Any] = {
-        "loop_rate": _rate(f.step_times),
-        "pose_rate": _arrival_rate(f.pose_arrivals),
+        "loop_rate": _rate(f.step_times, now),
+        "pose_rate": _arrival_rate(f.pose_arrivals, now),
     }
     if pose is not None and pose.valid:
         common.update(
@@ -473,6 +476,7 @@ def _body(ctx: ServiceContext) -> None:
     cfg = ctx.cfg.follower
     robot = load_robot(cfg.robot)
     f = Follower(ctx, robot)
+    clock = f.clock
     k = ctx.keys
     subs = [
         ctx.session.declare_subscriber(k.tracker_pose, f.poses.callback),
@@ -513,7 +517,7 @@ def _body(ctx: ServiceContext) -> None:
     def publish_status(run: Run | None) -> None:
         nonlocal last_status, last_phase
         pub_status.put(encode(_status(f, run)))
-        last_status = time.monotonic()
+        last_status = clock.now()
         last_phase = run.state.phase if run is not None else "idle"
 
     def halt(run: Run, reason: str) -> None:
@@ -533,11 +537,11 @@ def _body(ctx: ServiceContext) -> None:
             active = run is not None and run.state.phase in ACTIVE_PHASES
             wait = 0.1
             if active and last_pose_t is not None:
-                wait = max(0.0, cfg.pose_timeout - (time.monotonic() - last_pose_t)) + 1e-4
+                wait = max(0.0, cfg.pose_timeout - (clock.now() - last_pose_t)) + 1e-4
             elif active:
                 wait = cfg.pose_timeout
             item = f.poses.wait_newer(seen, wait)
-            now = time.monotonic()
+            now = clock.now()
             # a new run replaces a finished one
             with f.lock:
                 if f.pending is not None:

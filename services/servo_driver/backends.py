@@ -13,6 +13,7 @@ import numpy as np
 import zenoh
 
 from services.servo_driver.core import BackendState, ServoBackend, Targets
+from shared.clock import MONOTONIC, Clock
 from shared.codec import MessageError, decode, encode
 from shared.keys import Keys
 from shared.messages import SimJointsCommand, SimJointsState
@@ -30,9 +31,13 @@ SIM_TEMPERATURE = 30.0
 class SimBackend:
     """Joint commands to the simulated world, its joint state back."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, state_timeout: float) -> None:
+    def __init__(
+        self, session: zenoh.Session, keys: Keys, state_timeout: float, clock: Clock = MONOTONIC
+    ) -> None:
+        """``state_timeout``: s (on ``clock``, the one ``read``'s ``now`` is on) after which
+        the world's joint state is stale."""
         self._pub = session.declare_publisher(keys.sim_joints_command, express=True)
-        self._state = LatestValue()
+        self._state = LatestValue(clock)
         self._sub = session.declare_subscriber(keys.sim_joints_state, self._state.callback)
         self._timeout = state_timeout
         self._last: BackendState | None = None
@@ -49,6 +54,7 @@ class SimBackend:
                     alpha_r=float(f[1]),
                     beta_l=float(f[2]),
                     beta_r=float(f[3]),
+                    pose_source_stamp=targets.pose_source_stamp,
                 )
             )
         )
@@ -97,11 +103,12 @@ def make_backend(
     *,
     port: str | None = None,
     dry_run: bool = False,
+    clock: Clock = MONOTONIC,
 ) -> ServoBackend:
     """The backend called ``name``: ``sim`` or ``dynamixel`` (connected: its start-up checks
     ran; a missing or wrong servo raises ``DynamixelError`` naming the joint and ID)."""
     if name == "sim":
-        return SimBackend(session, keys, state_timeout)
+        return SimBackend(session, keys, state_timeout, clock)
     if name == "dynamixel":
         from services.servo_driver.dynamixel_backend import DynamixelBackend
 

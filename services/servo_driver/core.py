@@ -28,6 +28,7 @@ class Targets:
     track_right: float
     flippers: FloatArray
     watchdog: bool  # true: the tracks are stopped because commands stopped coming
+    pose_source_stamp: float | None = None  # the pose the last command answered (if said)
 
 
 @dataclass(frozen=True)
@@ -56,7 +57,7 @@ class ServoBackend(Protocol):
 
 
 class DriverCore:
-    """Limits and the watchdog. Times are this host's monotonic seconds."""
+    """Limits and the watchdog. Times are seconds on the service's clock (``shared.clock``)."""
 
     def __init__(self, limits: JointLimits, watchdog: float, flippers0: FloatArray) -> None:
         self.limits = limits
@@ -66,12 +67,19 @@ class DriverCore:
         self._want_flippers = np.asarray(flippers0, dtype=np.float64).copy()
         self._sent_flippers = self._want_flippers.copy()
         self._sent_t: float | None = None
+        self._pose_source_stamp: float | None = None
         self.watchdog_fired = False
 
     def on_command(
-        self, now: float, track_left: float, track_right: float, flippers: FloatArray
+        self,
+        now: float,
+        track_left: float,
+        track_right: float,
+        flippers: FloatArray,
+        pose_source_stamp: float | None = None,
     ) -> None:
-        """A new command; ValueError (and the command ignored) when not finite."""
+        """A new command (answering the pose of ``pose_source_stamp``, if it says); ValueError
+        (and the command ignored) when not finite."""
         tracks = clamp_tracks(track_left, track_right, self.limits)
         f = np.asarray(flippers, dtype=np.float64)
         if f.shape != (4,) or not np.all(np.isfinite(f)):
@@ -79,6 +87,7 @@ class DriverCore:
         self._want_tracks = tracks
         self._want_flippers = f
         self._last_command_t = now
+        self._pose_source_stamp = pose_source_stamp
 
     def targets(self, now: float) -> Targets:
         """What to send now: the last command, clamped, or stopped tracks by the watchdog."""
@@ -92,4 +101,10 @@ class DriverCore:
         self._sent_flippers = flippers
         self._sent_t = now
         left, right = (0.0, 0.0) if stale else self._want_tracks
-        return Targets(left, right, flippers, watchdog=stale and self._last_command_t is not None)
+        return Targets(
+            left,
+            right,
+            flippers,
+            watchdog=stale and self._last_command_t is not None,
+            pose_source_stamp=self._pose_source_stamp,
+        )

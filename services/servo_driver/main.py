@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import time
 from typing import Any
 
 import numpy as np
@@ -84,33 +83,39 @@ def _body(ctx: ServiceContext) -> None:
             robot,
             port=sc.port,
             dry_run=sc.dry_run,
+            clock=ctx.clock,
         )
     except DynamixelError as exc:
         raise StartupError(str(exc)) from None
     # start from where the flippers are (never command a jump to 0 at the first tick); the
     # first read of the dynamixel backend writes zero tracks and no flipper goal
-    first = backend.read(time.monotonic())
+    clock = ctx.clock  # [time] source: the watchdog, the rate limit and the tick run on it
+    first = backend.read(clock.now())
     flippers0 = first.flippers if first is not None and first.error is None else np.zeros(4)
     core = DriverCore(limits_of(robot), sc.watchdog, flippers0)
-    commands = LatestValue()
+    commands = LatestValue(clock)
     sub = ctx.session.declare_subscriber(ctx.keys.servo_command, commands.callback)
     pub = ctx.session.declare_publisher(ctx.keys.servo_state, express=True)
     period = 1.0 / sc.state_rate
-    next_tick = time.monotonic()
+    next_tick = clock.now()
     seen = 0
     fired = False
     sent_since_tick = False  # a command was sent on arrival since the last tick
     ctx.ready()
     try:
         while not ctx.stop.is_set():
-            item = commands.wait_newer(seen, timeout=max(0.0, next_tick - time.monotonic()))
-            now = time.monotonic()
+            item = commands.wait_newer(seen, timeout=max(0.0, next_tick - clock.now()))
+            now = clock.now()
             if item is not None:
                 seen = item.count
                 try:
                     cmd = decode(item.payload, ServoCommand)
                     core.on_command(
-                        item.t, cmd.track_left, cmd.track_right, np.array(cmd.flippers())
+                        item.t,
+                        cmd.track_left,
+                        cmd.track_right,
+                        np.array(cmd.flippers()),
+                        cmd.pose_source_stamp,
                     )
                 except (MessageError, ValueError) as exc:
                     log_limited(
@@ -138,7 +143,7 @@ def _body(ctx: ServiceContext) -> None:
     finally:
         # leave the tracks stopped, the flippers where they are
         try:
-            last = core.targets(time.monotonic())
+            last = core.targets(clock.now())
             backend.send(Targets(0.0, 0.0, last.flippers, watchdog=True))
         finally:
             sub.undeclare()

@@ -14,6 +14,11 @@ Two threads:
   the planner's configuration). A step that takes long (the robot tipping over an edge)
   delays the world, not the streams, and is logged.
 
+With ``[time] source = "sim"`` (METHOD section 8) one loop does both, in lockstep: the world
+steps exactly ``1 / rate`` s, then ``sim/clock`` (its time), the mocap frames and the joint
+state are published, at ``[time] speed`` steps of simulated time per wall second; the
+services' timers run on that clock (``shared.clock``), so a host stall stalls the world too.
+
 When the robot leaves the map, the world stops moving and the mocap reports ``valid: false``
 (tracking lost), which the rest of the system must treat as a fault.
 """
@@ -35,12 +40,13 @@ import zenoh
 
 from services.sim.motors import BusMotors, MotorLink, ZenohMotors
 from services.sim.world import QuasiStaticWorld, World, WorldError
+from shared.clock import ManualClock
 from shared.codec import encode
 from shared.deployment import DeploymentConfig, SimConfig
 from shared.elevation import ElevationMap, MapError
 from shared.inflation import inflate_map
 from shared.maps import load_map
-from shared.messages import Pose, SimJointsState
+from shared.messages import Pose, SimClockTick, SimJointsState
 from shared.pose import matrix_from_quaternion, quaternion_from_matrix
 from shared.robot import RobotModel, load_robot
 from shared.service import LatestValue, ServiceContext, log_limited, main_of
@@ -51,6 +57,7 @@ SWITCH_INTERVAL = 0.0005  # s: Python's thread switch interval in the world (def
 MAX_STEP = 0.05  # s: the most world time one step integrates (a slower step lags real time)
 LATE_WARN_PERIODS = 2  # clock periods late: logged (evidence for a pose gap downstream)
 LATE_RESYNC_PERIODS = 5  # clock periods late: the clock re-synchronises (frames skipped)
+LOCKSTEP_WINDOW = 0.1  # s of world time: answers this recent mean the loop is closed
 
 
 def _rotvec_matrix(v: np.ndarray) -> np.ndarray:
@@ -119,11 +126,29 @@ def _body(ctx: ServiceContext) -> None:
         math.degrees(q[5]),
         sc.rate,
     )
-    commands = LatestValue()
+    commands = LatestValue(ctx.clock)
     sub = ctx.session.declare_subscriber(ctx.keys.sim_joints_command, commands.callback)
     pub_mocap = ctx.session.declare_publisher(ctx.keys.sim_mocap, express=True)
     pub_joints = ctx.session.declare_publisher(ctx.keys.sim_joints_state, express=True)
     mocap = Mocap(sc.mocap_noise_position, sc.mocap_noise_angle, sc.mocap_latency, sc.seed)
+    if ctx.cfg.time.source == "sim":
+        # wire is refused with sim time (DeploymentConfig): the motors are Zenoh's
+        pub_clock = ctx.session.declare_publisher(ctx.keys.sim_clock, express=True)
+        ctx.log.info("publishing sim/clock; the world paced at speed %g", ctx.cfg.time.speed)
+        ctx.ready()
+        try:
+            _run_on_sim_time(
+                ctx,
+                world,
+                ZenohMotors(commands, sc.motor_watchdog),
+                mocap,
+                (pub_clock, pub_mocap, pub_joints),
+                1.0 / sc.rate,
+            )
+        finally:
+            ctx.stop.set()
+            sub.undeclare()
+        return
     # the clock thread must get the interpreter soon when the world thread is busy stepping
     sys.setswitchinterval(SWITCH_INTERVAL)
     state = _Shared(world)
@@ -269,18 +294,102 @@ def _publish_on_ticks(
                     pose.valid,
                     timestamp=pose.source_stamp,
                 )
-        pub_joints.put(
-            encode(
-                SimJointsState(
-                    track_left=float(tracks[0]),
-                    track_right=float(tracks[1]),
-                    alpha_l=float(fl[0]),
-                    alpha_r=float(fl[1]),
-                    beta_l=float(fl[2]),
-                    beta_r=float(fl[3]),
+        pub_joints.put(encode(_joints_message(tracks, fl)))
+
+
+def _joints_message(tracks: np.ndarray, flippers: np.ndarray) -> SimJointsState:
+    """``sim/joints/state`` of the motors' measured track speeds (2,) and flippers (4,)."""
+    return SimJointsState(
+        track_left=float(tracks[0]),
+        track_right=float(tracks[1]),
+        alpha_l=float(flippers[0]),
+        alpha_r=float(flippers[1]),
+        beta_l=float(flippers[2]),
+        beta_r=float(flippers[3]),
+    )
+
+
+def _run_on_sim_time(
+    ctx: ServiceContext,
+    world: World,
+    motors: ZenohMotors,
+    mocap: Mocap,
+    pubs: tuple[zenoh.Publisher, zenoh.Publisher, zenoh.Publisher],
+    dt: float,
+) -> None:
+    """``[time] source = "sim"``: one loop steps the world by exactly ``dt``, sets the clock
+    (``ctx.clock``, a ManualClock) and publishes ``sim/clock``, the mocap frames due and the
+    joint state, paced at ``[time] speed`` (``dt / speed`` wall s a step). Time is never
+    skipped: a late step (a slow world step, a host stall) delays the world and its clock
+    together, and once it is more than ``LATE_RESYNC_PERIODS`` steps behind its pace the
+    pace starts again from now (logged) instead of racing to catch up."""
+    clock = ctx.clock
+    assert isinstance(clock, ManualClock), "the world sets its own clock"
+    pub_clock, pub_mocap, pub_joints = pubs
+    tc = ctx.cfg.time
+    speed = tc.speed
+    wall_dt = dt / speed
+    lost = False
+    t0 = time.monotonic()
+    k = 0
+    last_frame: float | None = None  # source_stamp of the last mocap frame published
+    while not ctx.stop.is_set():
+        if tc.lockstep and last_frame is not None and _loop_closed(motors, last_frame):
+            if not motors.wait_answer(last_frame, tc.lockstep_timeout):
+                log_limited(
+                    ctx.log,
+                    "lockstep",
+                    logging.WARNING,
+                    "lockstep: no command answered the mocap frame of %.3f s within %.0f ms"
+                    " (wall); stepping on",
+                    last_frame,
+                    1e3 * tc.lockstep_timeout,
                 )
+            t0 = time.monotonic() - k * wall_dt  # the pace counts from the answer
+        k += 1
+        wait = t0 + k * wall_dt - time.monotonic()
+        if wait > 0:
+            if ctx.stop.wait(wait):
+                return
+        elif wait < -LATE_RESYNC_PERIODS * wall_dt:
+            # harmless on the world's own clock (nothing is skipped): the pace is a maximum
+            log_limited(
+                ctx.log,
+                "pace",
+                logging.DEBUG,
+                "the world is %.0f ms (wall) behind its pace at speed %g: pacing from now",
+                -1e3 * wait,
+                speed,
             )
-        )
+            t0 = time.monotonic() - k * wall_dt
+        cmd = motors.command(clock.now())
+        flippers = world.flippers if cmd.flippers is None else cmd.flippers
+        if not lost:
+            try:
+                world.step(dt, cmd.track_left, cmd.track_right, flippers)
+            except WorldError as exc:
+                lost = True
+                ctx.log.error("the robot left the world: %s (tracking lost from now on)", exc)
+        sim_time = k * dt
+        clock.set(sim_time)
+        js = world.joint_state()
+        motors.report(js.track_speeds, js.flippers)
+        pub_clock.put(encode(SimClockTick(time=sim_time, speed=speed)))
+        position, quat = world.mocap()
+        mocap.observe(sim_time, sim_time, position, quat, valid=not lost)
+        for pose in mocap.due(sim_time):
+            pub_mocap.put(encode(pose))
+            last_frame = pose.source_stamp
+        pub_joints.put(encode(_joints_message(js.track_speeds, js.flippers)))
+
+
+def _loop_closed(motors: ZenohMotors, last_frame: float) -> bool:
+    """Whether the services answer the mocap frames (``[time] lockstep`` waits only then):
+    the latest command answered a frame at most ``LOCKSTEP_WINDOW`` s older than the last.
+    Before a run (no command answers a pose), and once the answers stop (a service died),
+    the world runs on at its pace, and the services' timers see what follows."""
+    answered = motors.answered()
+    return answered is not None and last_frame - answered <= LOCKSTEP_WINDOW
 
 
 def _step_world(

@@ -16,16 +16,18 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
+from shared.clock import MONOTONIC
 from shared.codec import MessageError, decode
 from shared.messages import SimJointsCommand
 from shared.robot import RobotModel
-from shared.service import LatestValue, log_limited
+from shared.service import LatestValue, Received, log_limited
 
 log = logging.getLogger("flipper.sim")
 
@@ -33,6 +35,7 @@ FloatArray = NDArray[np.float64]
 
 SIM_VOLTAGE = 12.0  # V
 SIM_TEMPERATURE = 30.0  # deg C
+STAMP_EPS = 1e-9  # s: a pose stamp this close counts as the same pose
 
 
 @dataclass(frozen=True)
@@ -61,8 +64,7 @@ class ZenohMotors:
         self._cmd: SimJointsCommand | None = None
         self._t = -math.inf
 
-    def command(self, now: float) -> MotorCommand:
-        item = self._commands.latest()
+    def _take(self, item: Received | None) -> None:
         if item is not None and item.count != self._seen:
             self._seen = item.count
             try:
@@ -70,6 +72,27 @@ class ZenohMotors:
                 self._t = item.t
             except MessageError as exc:
                 log_limited(log, "cmd", logging.WARNING, "sim/joints/command ignored: %s", exc)
+
+    def answered(self) -> float | None:
+        """The ``pose_source_stamp`` of the latest command (None: it says none)."""
+        self._take(self._commands.latest())
+        return None if self._cmd is None else self._cmd.pose_source_stamp
+
+    def wait_answer(self, stamp: float, timeout: float) -> bool:
+        """Wait (``timeout`` s of wall time at most) for a command that answers the pose of
+        ``stamp`` or a later one; whether it came. (The world's ``[time] lockstep``.)"""
+        deadline = time.monotonic() + timeout
+        while True:
+            done = self.answered()
+            if done is not None and done >= stamp - STAMP_EPS:
+                return True
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            self._commands.wait_newer(self._seen, left, clock=MONOTONIC)
+
+    def command(self, now: float) -> MotorCommand:
+        self._take(self._commands.latest())
         c = self._cmd
         if c is None:
             return MotorCommand(0.0, 0.0, None)

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import time
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -42,7 +41,7 @@ class SimSource:
     """``sim/mocap`` -> ``tracker/pose``."""
 
     def run(self, ctx: ServiceContext, publish: Publish) -> None:
-        frames = LatestValue()
+        frames = LatestValue(ctx.clock)
         sub = ctx.session.declare_subscriber(ctx.keys.sim_mocap, frames.callback)
         timeout = ctx.cfg.tracker_bridge.dropout_timeout
         seen = 0
@@ -52,7 +51,7 @@ class SimSource:
                 item = frames.wait_newer(seen, timeout)
                 if item is None:
                     if last_t is not None:
-                        gap = time.monotonic() - last_t
+                        gap = ctx.clock.now() - last_t
                         log_limited(
                             ctx.log,
                             "dropout",

@@ -1,0 +1,186 @@
+"""The clocks timers run on (``shared.clock``): the simulated world's time and the waits on it."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from types import SimpleNamespace
+
+import pytest
+
+from shared.clock import MONOTONIC, SIM_POLL, ManualClock, SimClock
+from shared.codec import encode
+from shared.deployment import DeploymentError, load_deployment
+from shared.messages import SimClockTick
+from shared.service import LatestValue, SampleQueue
+
+
+def _sample(data: bytes) -> SimpleNamespace:
+    return SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: data))
+
+
+def _tick(t: float) -> SimpleNamespace:
+    return _sample(encode(SimClockTick(time=t, speed=1.0)))
+
+
+def test_sim_clock_follows_its_ticks_and_counts_what_it_rejects() -> None:
+    clock = SimClock()
+    assert math.isnan(clock.now())
+    assert not clock.wait_started(0.05)
+    for t in (0.01, 0.02, 0.03):
+        clock.callback(_tick(t))
+    assert clock.now() == 0.03 and clock.ticks == 3
+    clock.callback(_sample(b"\x00 not msgpack"))
+    clock.callback(
+        _sample(encode(SimClockTick(time=5.0, speed=1.0)).replace(b"sim_clock", b"sim_clack"))
+    )
+    assert clock.rejected == 2 and clock.now() == 0.03
+    assert clock.wait_started(0.0)
+    # the world restarted: its time starts again, and the restart is counted
+    clock.callback(_tick(0.01))
+    assert clock.now() == 0.01 and clock.restarts == 1
+
+
+def test_sim_clock_wait_started_wakes_on_the_first_tick() -> None:
+    clock = SimClock()
+    threading.Timer(0.05, clock.callback, args=(_tick(0.01),)).start()
+    t0 = time.monotonic()
+    assert clock.wait_started(5.0)
+    assert time.monotonic() - t0 < 2.0
+    stop = threading.Event()
+    stop.set()
+    assert not SimClock().wait_started(5.0, stop)
+
+
+def test_wall_timeouts() -> None:
+    assert MONOTONIC.wall_timeout(0.3) == 0.3 and MONOTONIC.wall_timeout(-1.0) == 0.0
+    for clock in (ManualClock(), SimClock()):
+        assert clock.wall_timeout(0.3) == SIM_POLL
+        assert clock.wall_timeout(SIM_POLL / 2) == SIM_POLL / 2
+        assert clock.wall_timeout(-1.0) == 0.0
+
+
+def test_a_wait_on_a_stopped_clock_does_not_time_out() -> None:
+    """LatestValue.wait_newer on a simulated clock: wall time passing does not end the wait;
+    the clock passing the timeout does; a new value ends it at once. Arrival times are the
+    clock's."""
+    clock = ManualClock(10.0)
+    values = LatestValue(clock)
+    result: list[object] = []
+
+    def waiter() -> None:
+        result.append(values.wait_newer(0, timeout=0.05))
+
+    th = threading.Thread(target=waiter)
+    th.start()
+    time.sleep(0.3)  # six timeouts of wall time: the clock has not moved
+    assert th.is_alive() and not result
+    clock.set(10.049)
+    time.sleep(0.05)
+    assert th.is_alive()
+    clock.set(10.051)
+    th.join(2.0)
+    assert result == [None]
+
+    th = threading.Thread(target=waiter)
+    th.start()
+    time.sleep(0.05)
+    clock.set(10.5)  # the new wait began at 10.051 or later: 0.05 s from then has passed
+    th.join(2.0)
+    assert result[-1] is None
+
+    clock.set(11.0)
+    th = threading.Thread(target=waiter)
+    th.start()
+    time.sleep(0.05)
+    values.callback(_sample(b"x"))
+    th.join(2.0)
+    got = result[-1]
+    assert got is not None and got.payload == b"x" and got.t == 11.0  # type: ignore[attr-defined]
+
+
+def test_sample_queue_on_a_manual_clock() -> None:
+    clock = ManualClock(3.0)
+    q = SampleQueue(4, clock)
+    q.callback(_sample(b"a"))
+    item = q.get(0.0)
+    assert item is not None and item.t == 3.0
+    t0 = time.monotonic()
+    done: list[object] = []
+    th = threading.Thread(target=lambda: done.append(q.get(0.01)))
+    th.start()
+    time.sleep(0.1)
+    assert th.is_alive()
+    clock.set(3.02)
+    th.join(2.0)
+    assert done == [None] and time.monotonic() - t0 < 2.0
+
+
+@pytest.mark.parametrize(
+    "overrides, words",
+    [
+        ({"time.speed": 2.0}, 'time.speed 2 needs time.source = "sim"'),
+        ({"time.source": "sim", "sim.wire": True}, "sim.wire"),
+        ({"time.source": "sim", "servo_driver.backend": "dynamixel"}, "real servos"),
+        ({"time.source": "sim", "tracker_bridge.source": "natnet"}, "tracker_bridge.source"),
+        ({"time.source": "sim", "time.speed": 0.0}, "time.speed"),
+        ({"time.source": "sim", "time.speed": 100.0}, "time.speed"),
+        ({"time.source": "wall"}, "time.source"),
+    ],
+)
+def test_sim_time_is_refused_outside_the_simulation(overrides: dict, words: str) -> None:
+    with pytest.raises(DeploymentError, match=words.replace("(", r"\(").replace(")", r"\)")):
+        load_deployment(None, overrides=overrides)
+
+
+def test_sim_time_settings_load() -> None:
+    cfg = load_deployment(None, overrides={"time.source": "sim", "time.speed": 3.0})
+    assert cfg.time.source == "sim" and cfg.time.speed == 3.0
+    assert load_deployment(None).time.source == "monotonic"
+
+
+def _command(stamp: float | None) -> SimpleNamespace:
+    from shared.messages import SimJointsCommand
+
+    msg = SimJointsCommand(
+        track_left=0.1,
+        track_right=0.1,
+        alpha_l=0.0,
+        alpha_r=0.0,
+        beta_l=0.0,
+        beta_r=0.0,
+        pose_source_stamp=stamp,
+    )
+    return _sample(encode(msg))
+
+
+def test_the_world_waits_for_the_answer_to_its_last_frame() -> None:
+    """``[time] lockstep``: ZenohMotors.wait_answer returns once a command answers the frame
+    (or a later one), and gives up after its wall-clock timeout; the loop counts as closed
+    only while the answers are recent."""
+    from services.sim.main import LOCKSTEP_WINDOW, _loop_closed
+    from services.sim.motors import ZenohMotors
+
+    clock = ManualClock(0.0)
+    values = LatestValue(clock)
+    motors = ZenohMotors(values, watchdog=0.1)
+    assert motors.answered() is None and not _loop_closed(motors, 1.0)
+    values.callback(_command(None))  # a command that answers no pose (the driver's own tick)
+    t0 = time.monotonic()
+    assert not motors.wait_answer(1.0, 0.05)
+    assert 0.04 <= time.monotonic() - t0 < 1.0
+    values.callback(_command(0.99))
+    assert motors.answered() == 0.99 and _loop_closed(motors, 1.0)
+    assert not _loop_closed(motors, 0.99 + LOCKSTEP_WINDOW + 0.01)
+    threading.Timer(0.05, values.callback, args=(_command(1.0),)).start()
+    t0 = time.monotonic()
+    assert motors.wait_answer(1.0, 5.0)
+    assert time.monotonic() - t0 < 2.0
+    assert motors.wait_answer(0.5, 0.0)  # an older frame is answered already
+    # the commands still drive the motors, their age on the world's clock
+    clock.set(0.05)
+    cmd = motors.command(clock.now())
+    assert cmd.track_left == 0.1
+    clock.set(0.2)
+    assert motors.command(clock.now()).track_left == 0.0  # the world's own watchdog
