@@ -18,6 +18,7 @@ Usage: python benchmarks/bench_system.py [--queries 20]
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import time
@@ -42,7 +43,8 @@ from shared.messages import (  # noqa: E402
 from tests.system_harness import Collector, stack, wait_for  # noqa: E402
 from tests.test_system_faults import _first_zero_after  # noqa: E402
 
-SECTIONS = {"mapper": {"map": "flat"}, "sim": {"map": "flat"}}
+# METHOD's own 50 ms pose timer (the test harness's default is its 2x CI margin)
+SECTIONS = {"mapper": {"map": "flat"}, "sim": {"map": "flat"}, "follower": {"pose_timeout": 0.05}}
 
 
 def pct(a: np.ndarray, q: float) -> float:
@@ -80,8 +82,24 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--queries", type=int, default=20)
     ap.add_argument("--length", type=float, default=1.0, help="m of plan to follow")
+    ap.add_argument(
+        "--realtime-priority",
+        type=int,
+        default=0,
+        help="[scheduling] realtime_priority of the control path, and of this observer's"
+        " threads (0: the normal scheduler)",
+    )
     args = ap.parse_args()
-    with stack(sections=SECTIONS) as st:
+    sections = dict(SECTIONS)
+    if args.realtime_priority:
+        sections["scheduling"] = {"realtime_priority": args.realtime_priority}
+    with stack(sections=sections) as st:
+        if args.realtime_priority:
+            # the observer measures receive times: its threads (Zenoh's among them) at the
+            # control path's priority, set once the services (which must not inherit it) run
+            param = os.sched_param(args.realtime_priority)
+            for tid in os.listdir("/proc/self/task"):
+                os.sched_setscheduler(int(tid), os.SCHED_FIFO, param)
         k = st.keys
         status = Collector(st.session, k.follower_status)
         poses = Collector(st.session, k.tracker_pose)

@@ -365,9 +365,31 @@ class TimeSettings(_Section):
     )
 
 
+class SchedulingSettings(_Section):
+    """Real-time scheduling of the control path (``shared.scheduling``)."""
+
+    realtime_priority: int = Field(
+        0, ge=0, le=99, description="SCHED_FIFO priority of realtime_services (0: off)"
+    )
+    realtime_services: tuple[str, ...] = Field(
+        ("router", "sim", "tracker_bridge", "follower", "servo_driver"),
+        description="the services that take it: the path from the tracker to the servos (the"
+        " simulated world: its mocap clock only, not its physics)",
+    )
+
+    @field_validator("realtime_services")
+    @classmethod
+    def _known(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        unknown = [n for n in v if n not in SERVICE_NAMES]
+        if unknown:
+            raise ValueError(f"unknown services {unknown}: one of {', '.join(SERVICE_NAMES)}")
+        return v
+
+
 class DeploymentConfig(_Section):
     zenoh: ZenohSettings = ZenohSettings()
     time: TimeSettings = TimeSettings()
+    scheduling: SchedulingSettings = SchedulingSettings()
     security: SecuritySettings = SecuritySettings()
     mapper: MapperConfig = MapperConfig()
     planner: PlannerServiceConfig = PlannerServiceConfig()

@@ -30,6 +30,7 @@ import concurrent.futures as futures
 import hashlib
 import json
 import math
+import multiprocessing
 import os
 import re
 import sys
@@ -435,7 +436,10 @@ def run_experiment(
     results: list[dict[str, Any]] = []
     todo: list[tuple[Job, dict[str, Any]]] = []
     t0 = time.monotonic()
-    with futures.ProcessPoolExecutor(max_workers=jobs) as pool:
+    # spawn, not fork: a process forked while its parent holds a Zenoh session hangs in its
+    # own session (ZENOH.md), and the stack engine's workers open one
+    spawn = multiprocessing.get_context("spawn")
+    with futures.ProcessPoolExecutor(max_workers=jobs, mp_context=spawn) as pool:
         plans = dict(
             zip(
                 cases,

@@ -43,6 +43,7 @@ from shared.deployment import (
     load_deployment,
 )
 from shared.keys import Keys
+from shared.scheduling import SchedulingError, drop_realtime, take_realtime
 from shared.security import security_settings
 
 __all__ = [
@@ -315,6 +316,15 @@ def run_service(
         log.error("bad configuration: %s", exc)
         return EXIT_CONFIG
     set_max_message_bytes(cfg.zenoh.max_message_bytes)
+    sched = cfg.scheduling
+    if sched.realtime_priority > 0 and name in sched.realtime_services:
+        # before the session opens: its threads inherit the policy
+        try:
+            take_realtime(sched.realtime_priority)
+        except SchedulingError as exc:
+            log.error("%s", exc)
+            return EXIT_RUNTIME
+        log.info("SCHED_FIFO priority %d", sched.realtime_priority)
     stop = threading.Event()
 
     def _on_signal(signum: int, _frame: object) -> None:
@@ -579,6 +589,7 @@ class QueryServer:
             self._reply_err(query, self._busy())
 
     def _work(self) -> None:
+        drop_realtime()  # answering a query is background work, whatever the service's policy
         while True:
             query = self._q.get()
             if query is None:

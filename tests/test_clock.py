@@ -184,3 +184,29 @@ def test_the_world_waits_for_the_answer_to_its_last_frame() -> None:
     assert cmd.track_left == 0.1
     clock.set(0.2)
     assert motors.command(clock.now()).track_left == 0.0  # the world's own watchdog
+
+
+def test_the_pacer_ticks_on_its_period_and_does_not_make_up_for_late_ticks() -> None:
+    from services.sim.main import Pacer
+
+    stop = threading.Event()
+    pacer = Pacer(0.01)
+    t0 = time.monotonic()
+    lates = [pacer.next(stop) for _ in range(5)]
+    took = time.monotonic() - t0
+    assert pacer.k == 5 and 0.045 <= took < 0.5, took
+    time.sleep(0.05)  # five ticks missed
+    late = pacer.next(stop)
+    assert late is not None and late >= 0.035
+    pacer.rebase()
+    t1 = time.monotonic()
+    assert pacer.next(stop) == 0.0 and time.monotonic() - t1 >= 0.009
+    pacer.set_period(0.001)
+    t2 = time.monotonic()
+    for _ in range(10):
+        pacer.next(stop)
+    assert time.monotonic() - t2 < 0.2 and pacer.k == 17
+    stop.set()
+    pacer.set_period(10.0)
+    assert pacer.next(stop) is None
+    assert all(x is not None and x >= 0 for x in lates)

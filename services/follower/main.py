@@ -74,6 +74,7 @@ from shared.messages import (
 from shared.plan_io import PlanFileError, validate_plan
 from shared.planner_config import PlannerConfig
 from shared.robot import RobotFileError, RobotModel, load_robot, robot_from_dict
+from shared.scheduling import drop_realtime
 from shared.service import (
     LatestValue,
     QueryServer,
@@ -312,6 +313,7 @@ class Follower:
         rest of the run's path (``path_watch.first_blocked``); a blocked path is handed to the
         loop (which stops the run at once) and, with ``replan_on_block``, a new plan from the
         configuration just passed is asked for and started like an operator's execute."""
+        drop_realtime()  # a path check may take long: never at the control loop's priority
         seen = 0
         while not self.ctx.stop.is_set():
             item = self.maps.wait_newer(seen, 0.2)

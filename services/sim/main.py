@@ -49,6 +49,7 @@ from shared.maps import load_map
 from shared.messages import Pose, SimClockTick, SimJointsState
 from shared.pose import matrix_from_quaternion, quaternion_from_matrix
 from shared.robot import RobotModel, load_robot
+from shared.scheduling import drop_realtime
 from shared.service import LatestValue, ServiceContext, log_limited, main_of
 
 log = logging.getLogger("flipper.sim")
@@ -247,6 +248,34 @@ class _Shared:
             self.lost = lost
 
 
+class Pacer:
+    """Ticks every ``period`` s of wall time (tick k due at t0 + k period); a late tick is
+    not made up for, and :meth:`rebase` starts the count again from now."""
+
+    def __init__(self, period: float) -> None:
+        self.period = period
+        self.k = 0  # ticks so far
+        self._t0 = time.monotonic()
+
+    def rebase(self) -> None:
+        """Tick k is now: the next is one period away."""
+        self._t0 = time.monotonic() - self.k * self.period
+
+    def set_period(self, period: float) -> None:
+        """A new period from now on (the count goes on)."""
+        if period != self.period:
+            self.period = period
+            self.rebase()
+
+    def next(self, stop: threading.Event) -> float | None:
+        """Wait for the next tick; how late it is (s, >= 0), or None once ``stop`` is set."""
+        self.k += 1
+        wait = self._t0 + self.k * self.period - time.monotonic()
+        if wait > 0:
+            return None if stop.wait(wait) else 0.0
+        return -wait
+
+
 def _publish_on_ticks(
     ctx: ServiceContext,
     state: _Shared,
@@ -259,26 +288,23 @@ def _publish_on_ticks(
     """Every ``dt`` s on the clock: the mocap frame and the joint state, whatever a world step
     costs (the world is stepped on another thread; a slow step delays the world, not the
     streams)."""
-    t0 = time.monotonic()
-    k = 0
+    pacer = Pacer(dt)
     while not ctx.stop.is_set():
-        k += 1
-        wait = t0 + k * dt - time.monotonic()
-        if wait > 0:
-            if ctx.stop.wait(wait):
-                return
-        elif wait < -LATE_WARN_PERIODS * dt:
-            resync = wait < -LATE_RESYNC_PERIODS * dt
+        late = pacer.next(ctx.stop)
+        if late is None:
+            return
+        if late > LATE_WARN_PERIODS * dt:
+            resync = late > LATE_RESYNC_PERIODS * dt
             log_limited(
                 ctx.log,
                 "clock",
                 logging.WARNING,
                 "sim clock %.1f ms late%s",
-                -1e3 * wait,
+                1e3 * late,
                 "; re-synchronising" if resync else "",
             )
             if resync:
-                t0 = time.monotonic() - k * dt
+                pacer.rebase()
         now = time.monotonic()
         with state.lock:
             position, quat, lost = state.position, state.quat, state.lost
@@ -319,22 +345,26 @@ def _run_on_sim_time(
 ) -> None:
     """``[time] source = "sim"``: one loop steps the world by exactly ``dt``, sets the clock
     (``ctx.clock``, a ManualClock) and publishes ``sim/clock``, the mocap frames due and the
-    joint state, paced at ``[time] speed`` (``dt / speed`` wall s a step). Time is never
-    skipped: a late step (a slow world step, a host stall) delays the world and its clock
-    together, and once it is more than ``LATE_RESYNC_PERIODS`` steps behind its pace the
-    pace starts again from now (logged) instead of racing to catch up."""
+    joint state, paced at ``[time] speed`` (``dt / speed`` wall s a step; in ``lockstep``
+    only while the loop is closed, real time otherwise). Time is never skipped: a late step
+    (a slow world step, a host stall) delays the world and its clock together, and once it
+    is more than ``LATE_RESYNC_PERIODS`` steps behind its pace the pace starts again from
+    now instead of racing to catch up."""
+    drop_realtime()  # on the world's own clock nothing needs a real-time priority
     clock = ctx.clock
     assert isinstance(clock, ManualClock), "the world sets its own clock"
     pub_clock, pub_mocap, pub_joints = pubs
     tc = ctx.cfg.time
-    speed = tc.speed
-    wall_dt = dt / speed
     lost = False
-    t0 = time.monotonic()
-    k = 0
+    pacer = Pacer(dt / tc.speed)
     last_frame: float | None = None  # source_stamp of the last mocap frame published
     while not ctx.stop.is_set():
-        if tc.lockstep and last_frame is not None and _loop_closed(motors, last_frame):
+        closed = tc.lockstep and last_frame is not None and _loop_closed(motors, last_frame)
+        # in lockstep the world outpaces real time only while the services answer it
+        speed = tc.speed if closed or not tc.lockstep else 1.0
+        pacer.set_period(dt / speed)
+        if closed:
+            assert last_frame is not None
             if not motors.wait_answer(last_frame, tc.lockstep_timeout):
                 log_limited(
                     ctx.log,
@@ -345,23 +375,21 @@ def _run_on_sim_time(
                     last_frame,
                     1e3 * tc.lockstep_timeout,
                 )
-            t0 = time.monotonic() - k * wall_dt  # the pace counts from the answer
-        k += 1
-        wait = t0 + k * wall_dt - time.monotonic()
-        if wait > 0:
-            if ctx.stop.wait(wait):
-                return
-        elif wait < -LATE_RESYNC_PERIODS * wall_dt:
+            pacer.rebase()  # the pace counts from the answer
+        late = pacer.next(ctx.stop)
+        if late is None:
+            return
+        if late > LATE_RESYNC_PERIODS * pacer.period:
             # harmless on the world's own clock (nothing is skipped): the pace is a maximum
             log_limited(
                 ctx.log,
                 "pace",
                 logging.DEBUG,
                 "the world is %.0f ms (wall) behind its pace at speed %g: pacing from now",
-                -1e3 * wait,
+                1e3 * late,
                 speed,
             )
-            t0 = time.monotonic() - k * wall_dt
+            pacer.rebase()
         cmd = motors.command(clock.now())
         flippers = world.flippers if cmd.flippers is None else cmd.flippers
         if not lost:
@@ -370,7 +398,7 @@ def _run_on_sim_time(
             except WorldError as exc:
                 lost = True
                 ctx.log.error("the robot left the world: %s (tracking lost from now on)", exc)
-        sim_time = k * dt
+        sim_time = pacer.k * dt
         clock.set(sim_time)
         js = world.joint_state()
         motors.report(js.track_speeds, js.flippers)
@@ -399,7 +427,10 @@ def _step_world(
     motors: MotorLink,
     dt: float,
 ) -> None:
-    """Step the world every ``dt`` s by the real time elapsed (at most MAX_STEP at once)."""
+    """Step the world every ``dt`` s by the real time elapsed (at most MAX_STEP at once).
+    Under ``[scheduling] realtime_priority`` only the clock thread keeps it (as a mocap
+    system's own hardware would): the physics runs under the normal scheduler."""
+    drop_realtime()
     lost = False
     sim_time = 0.0
     last = time.monotonic()
