@@ -652,14 +652,18 @@ class Planner:
             idx = cand[np.asarray(batch)]
             # the support-function margin is an estimate: confirm it exactly
             ok = exact_margins(self.checker, children[idx]) >= cfg.min_stability_margin
-            if prev is not None and ok.any():
-                sw = self.checker.sweep_ok(prev.q[parent[idx[ok]]], children[idx[ok]])
-                stats["sweeps"] += int(ok.sum())
-                sel.sweep_failed += int((~sw).sum())
-                ok[np.nonzero(ok)[0][~sw]] = False
+            # "sweeps" counts the candidates offered to the sweep check; each is swept only
+            # when it would enter the beam (``_LazySweeps``), which chooses the same ones
+            stats["sweeps"] += int(ok.sum()) if prev is not None else 0
+            sweeps = _LazySweeps(self.checker, prev, parent[idx], children[idx], ok)
             for j, p in enumerate(batch):
                 key = tuple(bucket[p].tolist())
-                if ok[j] and key not in sel.taken and sel.room(width, rank[p]):
+                if (
+                    ok[j]
+                    and key not in sel.taken
+                    and sel.room(width, rank[p])
+                    and sweeps.clean(j, max(1, width - len(sel.q)), sel)
+                ):
                     sel.taken.add(key)
                     sel.last_rank = rank[p]
                     c = int(cand[p])
@@ -805,6 +809,45 @@ class _Selection:
         return (
             rank is not None and self.last_rank is not None and bool((rank == self.last_rank).all())
         )
+
+
+class _LazySweeps:
+    """The sweep checks (``Checker.sweep_ok``) of one batch of B candidates, from their
+    parents in ``prev``, done only when asked for: candidate j's verdict is found together
+    with those of the next candidates that may be needed, in one call. Candidates asked for
+    in batch order get exactly the verdicts a sweep of the whole batch gives (each
+    transition's verdict is its own), so the beam takes the same ones; fewer are swept."""
+
+    def __init__(
+        self,
+        checker: Checker,
+        prev: _Beam | None,
+        parent: NDArray[np.intp],
+        children: FloatArray,
+        offered: NDArray[np.bool_],
+    ) -> None:
+        self._checker = checker
+        self._prev = prev
+        self._parent = parent  # (B,) index into prev
+        self._children = children  # (B, NQ)
+        self._offered = offered  # (B,) candidates that may be swept
+        self._done = np.zeros(offered.size, bool)
+        self._ok = np.zeros(offered.size, bool)
+
+    def clean(self, j: int, wanted: int, sel: _Selection) -> bool:
+        """Whether candidate j (offered) sweeps clean from its parent; when not known yet, the
+        sweeps of j and of the next offered candidates, ``wanted`` in all, are checked (the
+        failures counted in ``sel.sweep_failed``). Always clean without a previous beam."""
+        if self._prev is None:
+            return True
+        if not self._done[j]:
+            todo = np.nonzero(self._offered & ~self._done)[0]
+            todo = todo[todo >= j][:wanted]
+            sw = self._checker.sweep_ok(self._prev.q[self._parent[todo]], self._children[todo])
+            self._done[todo] = True
+            self._ok[todo] = sw
+            sel.sweep_failed += int((~sw).sum())
+        return bool(self._ok[j])
 
 
 @dataclass(frozen=True)
