@@ -26,8 +26,8 @@ from shared.checks import (
     Checker,
     PartEval,
     cog_xy,
-    exact_margins,
     first_failure,
+    margins_from_parts,
 )
 from shared.contact import Grid, roll_first_contact, tilted_first_contact, vertical_first_contact
 from shared.elevation import ElevationMap
@@ -271,7 +271,8 @@ class Planner:
             if good.size == 0:
                 worst = max(worst, int(a.fail.max()))
                 continue
-            self._select(sel, children, parent, a, good, prev, stats, width)
+            poses_of = _PoseParts(sub_sk, sub_base, pose_of)
+            self._select(sel, children, parent, a, good, prev, stats, width, poses_of)
         return worst, n_children
 
     def _assess_children(
@@ -612,9 +613,11 @@ class Planner:
         prev: _Beam | None,
         stats: dict[str, float],
         width: int,
+        poses_of: _PoseParts,
     ) -> None:
         """Add the best candidates to ``sel``: one per bucket (``_buckets``), each with a
-        clean sweep from its parent, until ``width`` are chosen."""
+        clean sweep from its parent, until ``width`` are chosen (``poses_of``: the
+        children's poses, their skeletons and base parts)."""
         cfg = self.cfg
         cost = a.cost[good]
         roll = np.abs(children[good, ROLL])
@@ -651,7 +654,8 @@ class Planner:
                 break
             idx = cand[np.asarray(batch)]
             # the support-function margin is an estimate: confirm it exactly
-            ok = exact_margins(self.checker, children[idx]) >= cfg.min_stability_margin
+            margins = self._exact_margins(children[idx], poses_of, idx)
+            ok = margins >= cfg.min_stability_margin
             # "sweeps" counts the candidates offered to the sweep check; each is swept only
             # when it would enter the beam (``_LazySweeps``), which chooses the same ones
             stats["sweeps"] += int(ok.sum()) if prev is not None else 0
@@ -670,6 +674,19 @@ class Planner:
                     sel.q.append(children[c])
                     sel.parent.append(int(parent[c]))
                     sel.cost.append(float(a.cost[c]))
+
+    def _exact_margins(
+        self, children: FloatArray, poses_of: _PoseParts, idx: NDArray[np.intp]
+    ) -> FloatArray:
+        """``exact_margins`` of the children ``idx`` (their rows ``children`` (C, NQ)): the
+        touching points of their poses' base parts, evaluated once per pose, and of their
+        flippers, evaluated here."""
+        ck = self.checker
+        rows = poses_of.pose_of[idx]
+        sk = poses_of.sk.take(rows)
+        segs = [(*ck.flipper_segment(sk, j, children[:, col]), 1) for j, col in enumerate(FLIPPERS)]
+        parts = [p.subset(rows) for p in poses_of.base] + ck.parts_of(segs, support=False)
+        return margins_from_parts(parts, cog_xy(ck, children))
 
     # ----------------------------------------------------------------------------------------
     def _backtrack(self, beams: list[_Beam], last: int) -> FloatArray:
@@ -848,6 +865,16 @@ class _LazySweeps:
             self._ok[todo] = sw
             sel.sweep_failed += int((~sw).sum())
         return bool(self._ok[j])
+
+
+@dataclass(frozen=True)
+class _PoseParts:
+    """The poses of a batch of children: the poses' skeletons and base parts (left track,
+    right track, belly; each of P poses) and each child's pose (C,)."""
+
+    sk: Skeleton
+    base: tuple[PartEval, PartEval, PartEval]
+    pose_of: NDArray[np.intp]
 
 
 @dataclass(frozen=True)

@@ -392,3 +392,35 @@ def test_sweep_ok_equals_sweep() -> None:
     ok, _ = planner.checker.sweep(qa, qb)
     assert np.array_equal(planner.checker.sweep_ok(qa, qb), ok)
     assert ok.any() and not ok.all()
+
+
+def test_exact_margins_from_pose_parts_equal_exact_margins() -> None:
+    """The children's exact stability margins from their poses' base parts (evaluated once
+    per pose) and their own flippers equal ``exact_margins`` of the children, bit for bit:
+    random poses over a step, several children per pose with random flipper angles."""
+    from shared.checks import exact_margins
+    from shared.kinematics import FLIPPERS, skeleton
+    from shared.planner import _PoseParts
+
+    robot = _robot()
+    emap = load_map("step:angle=20", (0.0, 0.0), (1.5, 0.0))
+    planner = Planner(inflate_map(emap, robot.geometry.wheel_radius), robot, PlannerConfig())
+    rng = np.random.default_rng(14)
+    m, c = 40, 300
+    poses = np.full((m, 10), np.nan)
+    poses[:, 0] = rng.uniform(0.0, 1.3, m)
+    poses[:, 1] = rng.uniform(-0.05, 0.05, m)
+    poses[:, 2] = rng.uniform(0.0, 0.15, m)
+    poses[:, 3] = rng.uniform(-0.2, 0.2, m)
+    poses[:, 4] = rng.uniform(-0.5, 0.5, m)
+    poses[:, 5] = np.where(rng.random(m) < 0.5, 0.0, rng.uniform(-0.3, 0.3, m))
+    sk = skeleton(poses, robot)
+    base = planner.checker.base_parts(sk)
+    pose_of = rng.integers(0, m, c)
+    children = poses[pose_of]
+    children[:, list(FLIPPERS)] = rng.uniform(-1.5, 1.0, (c, 4))
+    idx = rng.permutation(c)[: c // 2]
+    got = planner._exact_margins(children[idx], _PoseParts(sk, base, pose_of), idx)
+    want = exact_margins(planner.checker, children[idx])
+    assert np.array_equal(got, want)
+    assert (want > 0).any() and (want < 0).any() and np.isinf(want).any()
