@@ -647,8 +647,14 @@ def warm_up() -> float:
     tilted_first_contact(g, p, x, z, 0.02, np.array([-1.0]), np.array([1.0]))
     vertical_first_contact(g, p, np.array([1.0, 0.0]), 0.02, 0.01)
     roll_first_contact(g, p, x, y, 0.02, 0.02, np.array([1.0]), 0.01)
-    from shared.stability_kernels import group_max_kernel, margins_kernel
+    from shared.stability_kernels import children_parts_kernel, group_max_kernel, margins_kernel
 
     margins_kernel(np.zeros((1, 1, 2)), np.ones((1, 1), bool), np.zeros((1, 2)), np.empty(1))
     group_max_kernel(np.zeros((1, 2)), np.zeros(1, np.intp), np.full((1, 2), -np.inf))
+    one, k = np.zeros(1), np.zeros((1, 2))
+    yes, none = np.ones(1, bool), np.zeros(1, np.intp)
+    children_parts_kernel(
+        none, one, yes, yes, k, np.zeros((4, 1), np.intp), one, np.zeros(1, np.int16), yes, k, k,
+        np.empty(1), np.empty(1, np.int16), np.empty(1, bool), np.empty(1, bool), np.empty(1),
+    )  # fmt: skip
     return time.perf_counter() - t0

@@ -289,27 +289,17 @@ class Planner:
         (``sk``: the poses' skeletons, of which the flipper-independent points are used;
         ``pose_cost``: the poses' ``Checker.cost``)."""
         ck = self.checker
-        left, right, belly = base
-        clear = np.minimum(np.minimum(left.clearance, right.clearance), belly.clearance)[pose_of]
-        sup_l = left.touch[pose_of].copy()
-        sup_r = right.touch[pose_of].copy()
-        sf = np.maximum(np.maximum(left.support, right.support), belly.support)[pose_of]
-        ffail = np.zeros(children.shape[0], np.int16)
         # each flipper's distinct (pose, angle): their segments evaluated in one call
         segs = []
         distinct, invs = _flipper_keys(children, pose_of)
         for j, rows in enumerate(distinct):
             piv, tip = ck.flipper_segment(sk.take(rows[:, 0].astype(np.intp)), j, rows[:, 1])
             segs.append((piv, tip, 1))
-        for j, (part, inv) in enumerate(zip(ck.parts_of(segs), invs, strict=True)):
-            clear = np.minimum(clear, part.clearance[inv])
-            ffail = np.where(ffail == 0, part.fail[inv], ffail).astype(np.int16)
-            if j in (0, 2):
-                sup_l |= part.touch[inv]
-            else:
-                sup_r |= part.touch[inv]
-            sf = np.maximum(sf, part.support[inv])
-        margin = (sf - cog_xy(ck, poses)[pose_of] @ ck.dirs.T).min(axis=1)
+        flippers = ck.parts_of(segs)
+        cog_proj = cog_xy(ck, poses)[pose_of] @ ck.dirs.T  # (C, K), the children's rows
+        clear, ffail, sup_l, sup_r, margin = _combine_children_parts(
+            base, flippers, invs, pose_of, cog_proj
+        )
         fail = tfail.copy()
         rng = ck.ranges(children)
         for extra in (rng, ffail):
@@ -883,6 +873,82 @@ class _Leg:
     d: FloatArray
     yaw: float
     length: float
+
+
+_ChildParts = tuple[FloatArray, NDArray[np.int16], NDArray[np.bool_], NDArray[np.bool_], FloatArray]
+
+
+def _combine_children_parts(
+    base: tuple[PartEval, PartEval, PartEval],
+    flippers: list[PartEval],
+    invs: list[NDArray[np.intp]],
+    pose_of: NDArray[np.intp],
+    cog_proj: FloatArray,
+) -> _ChildParts:
+    """C children's clearance, first failed flipper check, left and right support (C,) and
+    support-function margin (C,) from their poses' base parts (left track, right track,
+    belly; of P poses, ``pose_of`` (C,)) and their flippers' parts (alpha_l, alpha_r,
+    beta_l, beta_r; each child's row ``invs[j]`` (C,)); ``cog_proj`` (C, K): the centres of
+    gravity projected on the support directions. One compiled loop
+    (``shared.stability_kernels.children_parts_kernel``); ``_combine_children_parts_numpy``
+    is the reference."""
+    from shared.stability_kernels import children_parts_kernel
+
+    left, right, belly = base
+    c = pose_of.shape[0]
+    offsets = np.cumsum([0] + [f.clearance.shape[0] for f in flippers[:-1]])
+    inv = np.ascontiguousarray(np.stack(invs) + offsets[:, None], np.intp)
+    clear = np.empty(c)
+    ffail = np.empty(c, np.int16)
+    sup_l = np.empty(c, bool)
+    sup_r = np.empty(c, bool)
+    margin = np.empty(c)
+    children_parts_kernel(
+        np.ascontiguousarray(pose_of, np.intp),
+        np.minimum(np.minimum(left.clearance, right.clearance), belly.clearance),
+        np.ascontiguousarray(left.touch),
+        np.ascontiguousarray(right.touch),
+        np.maximum(np.maximum(left.support, right.support), belly.support),
+        inv,
+        np.concatenate([f.clearance for f in flippers]),
+        np.concatenate([f.fail for f in flippers]).astype(np.int16),
+        np.concatenate([f.touch for f in flippers]),
+        np.ascontiguousarray(np.concatenate([f.support for f in flippers]), np.float64),
+        np.ascontiguousarray(cog_proj, np.float64),
+        clear,
+        ffail,
+        sup_l,
+        sup_r,
+        margin,
+    )
+    return clear, ffail, sup_l, sup_r, margin
+
+
+def _combine_children_parts_numpy(
+    base: tuple[PartEval, PartEval, PartEval],
+    flippers: list[PartEval],
+    invs: list[NDArray[np.intp]],
+    pose_of: NDArray[np.intp],
+    cog_proj: FloatArray,
+) -> _ChildParts:
+    """``_combine_children_parts`` with numpy, one flipper at a time: the reference the
+    tests compare with."""
+    left, right, belly = base
+    clear = np.minimum(np.minimum(left.clearance, right.clearance), belly.clearance)[pose_of]
+    sup_l = left.touch[pose_of].copy()
+    sup_r = right.touch[pose_of].copy()
+    sf = np.maximum(np.maximum(left.support, right.support), belly.support)[pose_of]
+    ffail = np.zeros(pose_of.shape[0], np.int16)
+    for j, (part, inv) in enumerate(zip(flippers, invs, strict=True)):
+        clear = np.minimum(clear, part.clearance[inv])
+        ffail = np.where(ffail == 0, part.fail[inv], ffail).astype(np.int16)
+        if j in (0, 2):
+            sup_l |= part.touch[inv]
+        else:
+            sup_r |= part.touch[inv]
+        sf = np.maximum(sf, part.support[inv])
+    margin = (sf - cog_proj).min(axis=1)
+    return clear, ffail, sup_l, sup_r, margin
 
 
 def _dedup(values: FloatArray, quantum: float) -> FloatArray:

@@ -153,3 +153,79 @@ def group_max_kernel(values: np.ndarray, owner: np.ndarray, out: np.ndarray) -> 
             v = values[m, k]
             if v > out[o, k]:
                 out[o, k] = v
+
+
+@njit(cache=True, inline="always")
+def _nan_max(a: float, b: float) -> float:
+    """np.maximum of two floats: NaN when either is NaN, else a unless b > a."""
+    if math.isnan(a):
+        return a
+    if math.isnan(b) or b > a:
+        return b
+    return a
+
+
+@njit(cache=True, inline="always")
+def _nan_min(a: float, b: float) -> float:
+    """np.minimum of two floats: NaN when either is NaN, else a unless b < a."""
+    if math.isnan(a):
+        return a
+    if math.isnan(b) or b < a:
+        return b
+    return a
+
+
+@njit(cache=True, nogil=True)
+def children_parts_kernel(
+    pose_of: np.ndarray,
+    base_clear: np.ndarray,
+    base_touch_l: np.ndarray,
+    base_touch_r: np.ndarray,
+    base_support: np.ndarray,
+    inv: np.ndarray,
+    f_clear: np.ndarray,
+    f_fail: np.ndarray,
+    f_touch: np.ndarray,
+    f_support: np.ndarray,
+    cog_proj: np.ndarray,
+    clear: np.ndarray,
+    ffail: np.ndarray,
+    sup_l: np.ndarray,
+    sup_r: np.ndarray,
+    margin: np.ndarray,
+) -> None:
+    """The parts of C children combined from their pose's and their four flippers' parts
+    (``shared.planner``'s ``_combine_children_parts_numpy``, the reference, element by
+    element): pose_of (C,) into the poses' base clearance (P,), left and right touching
+    (P,) and support function (P, K); inv (4, C) into the flippers' parts (alpha_l, alpha_r,
+    beta_l, beta_r, concatenated): clearance (U,), failed check (U,), touching (U,) and
+    support function (U, K); cog_proj (C, K) the centres of gravity's projections. Writes
+    the clearance (C,), the first failed flipper check (C,), left and right support (C,) and
+    the support-function margin (C,): min over K of (max of the supports - cog_proj)."""
+    n_k = base_support.shape[1]
+    for c in range(pose_of.shape[0]):
+        p = pose_of[c]
+        cl = base_clear[p]
+        ff = 0
+        tl = base_touch_l[p]
+        tr = base_touch_r[p]
+        for j in range(4):
+            u = inv[j, c]
+            cl = _nan_min(cl, f_clear[u])
+            if ff == 0:
+                ff = f_fail[u]
+            if j == 0 or j == 2:
+                tl = tl or f_touch[u]
+            else:
+                tr = tr or f_touch[u]
+        clear[c] = cl
+        ffail[c] = ff
+        sup_l[c] = tl
+        sup_r[c] = tr
+        m = np.inf
+        for k in range(n_k):
+            s = base_support[p, k]
+            for j in range(4):
+                s = _nan_max(s, f_support[inv[j, c], k])
+            m = _nan_min(m, s - cog_proj[c, k])
+        margin[c] = m

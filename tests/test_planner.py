@@ -424,3 +424,41 @@ def test_exact_margins_from_pose_parts_equal_exact_margins() -> None:
     want = exact_margins(planner.checker, children[idx])
     assert np.array_equal(got, want)
     assert (want > 0).any() and (want < 0).any() and np.isinf(want).any()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_combine_children_parts_equals_numpy(seed: int) -> None:
+    """The children's parts combined in one compiled loop equal the numpy form, bit for
+    bit: random base and flipper parts with -inf supports (nothing touching), NaN, inf,
+    -0.0 beside 0.0, and failures in every flipper."""
+    from shared.planner import _combine_children_parts, _combine_children_parts_numpy
+
+    rng = np.random.default_rng(60 + seed)
+    p, c, k = 9, 200, 36
+
+    def part(u: int) -> PartEval:
+        sup = np.round(rng.normal(0.1, 0.05, (u, k)), 2)
+        sup[rng.random((u, k)) < 0.2] = -np.inf
+        sup[rng.random((u, k)) < 0.05] = -0.0
+        clear = np.round(rng.normal(0.0, 0.01, u), 3)
+        clear[rng.random(u) < 0.1] = np.inf
+        if seed == 3:
+            sup[rng.random((u, k)) < 0.001] = np.nan
+            clear[rng.random(u) < 0.05] = np.nan
+        fail = np.where(rng.random(u) < 0.3, rng.integers(1, 14, u), 0).astype(np.int16)
+        touch = rng.random(u) < 0.5
+        return PartEval(clear, fail, touch, sup, np.zeros((u, 2, 2)), np.zeros((u, 2), bool))
+
+    base = (part(p), part(p), part(p))
+    sizes = rng.integers(1, 40, 4)
+    flippers = [part(int(u)) for u in sizes]
+    invs = [rng.integers(0, u, c) for u in sizes]
+    pose_of = rng.integers(0, p, c)
+    cog = np.round(rng.normal(0.0, 0.03, (c, k)) + rng.normal(0.0, 0.1, (c, 1)), 2)
+    got = _combine_children_parts(base, flippers, invs, pose_of, cog)
+    want = _combine_children_parts_numpy(base, flippers, invs, pose_of, cog)
+    for g, w in zip(got, want, strict=True):
+        assert g.dtype == w.dtype and g.shape == w.shape
+        assert np.array_equal(g, w, equal_nan=g.dtype.kind == "f")
+    margin = want[4]
+    assert (margin > 0).any() and (margin < 0).any() and (want[1] != 0).any()
