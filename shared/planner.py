@@ -261,11 +261,13 @@ class Planner:
             sub_base = (base[0].subset(idx), base[1].subset(idx), base[2].subset(idx))
             sub_sk = sk.take(idx)
             contacts, blocked = self._flipper_contacts(sub, sub_sk)
-            children, parent, pose_of, tfail = self._children(sub, contacts, blocked, prev)
+            children, parent, pose_of, tfail, keys = self._children(sub, contacts, blocked, prev)
             if children.shape[0] == 0:
                 worst = max(worst, int(tfail.max()) if tfail.size else 0)
                 continue
-            a = self._assess_children(sub, sub_sk, pcost[idx], sub_base, children, pose_of, tfail)
+            a = self._assess_children(
+                sub, sub_sk, pcost[idx], sub_base, children, pose_of, tfail, keys
+            )
             n_children += children.shape[0]
             good = np.nonzero(a.fail == 0)[0]
             if good.size == 0:
@@ -284,14 +286,16 @@ class Planner:
         children: FloatArray,
         pose_of: NDArray[np.intp],
         tfail: NDArray[np.int16],
+        keys: _FlipperKeys,
     ) -> Assessment:
         """Every configuration check of the children, from per-pose and per-flipper parts
         (``sk``: the poses' skeletons, of which the flipper-independent points are used;
-        ``pose_cost``: the poses' ``Checker.cost``)."""
+        ``pose_cost``: the poses' ``Checker.cost``; ``keys``: the children's
+        ``_flipper_keys``)."""
         ck = self.checker
         # each flipper's distinct (pose, angle): their segments evaluated in one call
         segs = []
-        distinct, invs = _flipper_keys(children, pose_of)
+        distinct, invs = keys
         for j, rows in enumerate(distinct):
             piv, tip = ck.flipper_segment(sk.take(rows[:, 0].astype(np.intp)), j, rows[:, 1])
             segs.append((piv, tip, 1))
@@ -544,9 +548,10 @@ class Planner:
         contacts: FloatArray,
         blocked: NDArray[np.bool_],
         prev: _Beam | None,
-    ) -> tuple[FloatArray, NDArray[np.intp], NDArray[np.intp], NDArray[np.int16]]:
+    ) -> tuple[FloatArray, NDArray[np.intp], NDArray[np.intp], NDArray[np.int16], _FlipperKeys]:
         """Children (C, NQ) of every (parent, pose, flipper variant): their parent and pose
-        indices and their failed transition or flipper check (0 = ok so far)."""
+        indices, their failed transition or flipper check (0 = ok so far) and their
+        flippers' distinct (pose, angle) rows (``_flipper_keys``)."""
         m = poses.shape[0]
         fl = list(FLIPPERS)
         pose_bad = np.asarray(blocked.any(axis=1), dtype=bool)
@@ -554,7 +559,7 @@ class Planner:
             q = poses.copy()
             q[:, fl] = contacts
             fail = np.where(pose_bad, CODE["flipper_above_limit"], 0).astype(np.int16)
-            return q, np.full(m, -1, np.intp), np.arange(m), fail
+            return q, np.full(m, -1, np.intp), np.arange(m), fail, _flipper_keys(q, np.arange(m))
         b = prev.q.shape[0]
         pi = np.repeat(np.arange(b), m)
         mi = np.tile(np.arange(m), b)
@@ -565,7 +570,8 @@ class Planner:
         keep = tfail == 0
         pi, mi, qa = pi[keep], mi[keep], qa[keep]
         if pi.size == 0:
-            return np.zeros((0, NQ)), np.zeros(0, np.intp), np.zeros(0, np.intp), tfail[~keep][:1]
+            none = np.zeros(0, np.intp)
+            return np.zeros((0, NQ)), none, none, tfail[~keep][:1], ([], [])
         rate = self.cfg.max_step_flipper(self.robot.limits.flipper_rate)
         hi = self.robot.limits.flipper_max
         c = contacts[mi]
@@ -591,7 +597,7 @@ class Planner:
         sel = order[np.sort(first)]
         q = poses[m_[sel]]
         q[:, fl] = ang[sel]
-        return q, p_[sel], m_[sel], f_[sel]
+        return q, p_[sel], m_[sel], f_[sel], _option_flipper_keys(opt, mi, sel)
 
     def _select(
         self,
@@ -999,9 +1005,10 @@ def _unique_rows(key: FloatArray) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     return order[new], inv
 
 
-def _flipper_keys(
-    children: FloatArray, pose_of: NDArray[np.intp]
-) -> tuple[list[FloatArray], list[NDArray[np.intp]]]:
+_FlipperKeys = tuple[list[FloatArray], list[NDArray[np.intp]]]
+
+
+def _flipper_keys(children: FloatArray, pose_of: NDArray[np.intp]) -> _FlipperKeys:
     """Per flipper (alpha_l, alpha_r, beta_l, beta_r) of children (C, NQ) of poses
     ``pose_of`` (C,): its distinct (pose, angle rounded to 1e-9) rows (U_j, 2) in
     ``_unique_rows``' order and each child's row (C,). All four found in one dedup, the
@@ -1020,6 +1027,25 @@ def _flipper_keys(
     bounds = np.searchsorted(uk[:, 0], np.arange(5.0))
     rows = [uk[bounds[j] : bounds[j + 1], 1:] for j in range(4)]
     invs = [inv[j * c : (j + 1) * c] - bounds[j] for j in range(4)]
+    return rows, invs
+
+
+def _option_flipper_keys(
+    opt: FloatArray, pose: NDArray[np.intp], slot: NDArray[np.intp]
+) -> _FlipperKeys:
+    """``_flipper_keys`` of children made by ``_flipper_variants`` of the options ``opt``
+    (C0, 4, V) of C0 (parent, pose) pairs of poses ``pose`` (C0,): child i is the variant
+    row ``slot[i]`` ((vf V + vr) C0 + pair), and every variant of every pair is a child or
+    has an identical one among them (so each flipper's distinct (pose, angle) rows are
+    those of its options). Found from the C0 V options instead of the children, of which
+    there are up to V times more."""
+    c0, _, nv = opt.shape
+    options = np.zeros((c0 * nv, NQ))
+    options[:, list(FLIPPERS)] = opt.transpose(0, 2, 1).reshape(-1, 4)  # row pair V + v
+    rows, inv_opt = _flipper_keys(options, np.repeat(pose, nv))
+    pair, variant = slot % c0, slot // c0
+    front, rear = pair * nv + variant // nv, pair * nv + variant % nv
+    invs = [inv_opt[j][front if j < 2 else rear] for j in range(4)]
     return rows, invs
 
 

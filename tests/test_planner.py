@@ -462,3 +462,37 @@ def test_combine_children_parts_equals_numpy(seed: int) -> None:
         assert np.array_equal(g, w, equal_nan=g.dtype.kind == "f")
     margin = want[4]
     assert (margin > 0).any() and (margin < 0).any() and (want[1] != 0).any()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_option_flipper_keys_equal_the_childrens(seed: int) -> None:
+    """The children's flipper keys found from their flipper options equal ``_flipper_keys``
+    of the children themselves, bit for bit: options with repeated values (also across
+    pairs of one pose) and angles equal up to the rounding, the identical children deduped
+    as the planner dedups them (the first of each kept, in a random order)."""
+    from shared.kinematics import FLIPPERS
+    from shared.planner import (
+        _flipper_keys,
+        _flipper_variants,
+        _option_flipper_keys,
+        _unique_rows,
+    )
+
+    rng = np.random.default_rng(30 + seed)
+    for c0, m, nv in ((1, 1, 1), (12, 3, 6), (80, 9, 6)):
+        opt = rng.integers(-3, 4, (c0, 4, nv)) * 0.1
+        opt[rng.random(opt.shape) < 0.2] += 1e-12  # the same angle after rounding
+        pose = rng.integers(0, m, c0)
+        ang, _ = _flipper_variants(opt, np.ones(opt.shape, bool))
+        pose_of = np.tile(pose, nv * nv)
+        order = rng.permutation(ang.shape[0])
+        first, _ = _unique_rows(np.column_stack([pose_of[order], np.round(ang[order], 9)]))
+        slot = order[np.sort(first)]
+        children = np.zeros((slot.size, 10))
+        children[:, list(FLIPPERS)] = ang[slot]
+        rows, invs = _option_flipper_keys(opt, pose, slot)
+        want_rows, want_invs = _flipper_keys(children, pose_of[slot])
+        for j in range(4):
+            assert np.array_equal(rows[j], want_rows[j])
+            assert np.array_equal(invs[j], want_invs[j])
+        assert c0 == 1 or slot.size < ang.shape[0]  # identical children were dropped
