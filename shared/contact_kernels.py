@@ -635,6 +635,21 @@ def _roll_row_cols(
     return _col_range(xlo, xhi, pxi, ox, h, c0, w)
 
 
+_ROLL_SKIP_MAX = 1.2  # radians: below this |angle|, tan's slope keeps _ROLL_SKIP_REL ample
+_ROLL_SKIP_REL = 1.0e-10  # relative margin of _below_angle, far above rounding (1e-16)
+
+
+@njit(cache=True, inline="always")
+def _below_angle(y: float, x: float, tan_best: float) -> bool:
+    """Whether atan2(y, x), x > 0, is certainly below the angle whose tangent is
+    ``tan_best`` (|angle| <= _ROLL_SKIP_MAX; NaN: never): y / x below tan_best by the relative
+    margin _ROLL_SKIP_REL puts the angle below by about _ROLL_SKIP_REL |angle| / 4, far more
+    than atan2, tan and the product round, so the computed atan2 is below the computed
+    angle (or equal when both are zero: a tie, which never raises a maximum either)."""
+    lim = x * tan_best
+    return y < lim - abs(lim) * _ROLL_SKIP_REL
+
+
 @njit(cache=True, inline="always")
 def _atan2_bound(y_hi: float, x_lo: float, x_hi: float) -> float:
     """An upper bound of atan2(y, x) over y <= y_hi and 0 < x_lo <= x <= x_hi."""
@@ -669,8 +684,10 @@ def roll_first_contact_kernel(
     sub-samples, so the cells may be visited in any order: block by block, the blocks with
     the highest bound on their elevation first, stopping when no block left can raise the
     maximum (nor reach ``upper``, where a contact blocks). The bound holds for every
-    sub-sample of the block, with a margin far above rounding: the same cells decide.
-    ``prune`` False visits every cell (the tests' reference for the pruning).
+    sub-sample of the block, with a margin far above rounding: the same cells decide. Within
+    a block, a sub-sample certainly below the maximum so far (``_below_angle``) is not
+    evaluated. ``prune`` False visits and evaluates every cell (the tests' reference for the
+    pruning).
     """
     n = p.shape[0]
     radius = 0.5 * np.hypot(base_length, width) + h
@@ -748,6 +765,7 @@ def roll_first_contact_kernel(
                 nb += 1
         order = np.argsort(-b_bound[:nb])
         best = -np.inf
+        tan_best = np.nan  # tan(best) while |best| <= _ROLL_SKIP_MAX, else NaN: no skipping
         for t in range(nb):
             j = order[t]
             if best == np.inf:
@@ -794,13 +812,19 @@ def roll_first_contact_kernel(
                         bottom = max(z_lo, za_lo)
                         if not (vt > eps + _EDGE and vt <= width + _EDGE and top >= bottom):
                             continue
-                        e_hi = np.arctan2(n0 + top * nz, vt)
+                        y_top = n0 + top * nz
+                        if prune and _below_angle(y_top, vt, tan_best):
+                            continue  # atan2(y_top, vt) < best: it cannot raise the maximum
+                        e_hi = np.arctan2(y_top, vt)
                         if e_hi >= up:
                             e_lo = np.arctan2(n0 + bottom * nz, vt)
                             if e_lo <= up:
                                 best = np.inf
                         else:
-                            best = max(best, e_hi)
+                            raised = max(best, e_hi)
+                            if raised != best:
+                                best = raised
+                                tan_best = np.tan(best) if abs(best) <= _ROLL_SKIP_MAX else np.nan
         out[i] = best
 
 

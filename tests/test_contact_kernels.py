@@ -426,3 +426,29 @@ def test_owned_copies_are_fresh_c_contiguous_float64() -> None:
         assert np.array_equal(got, np.broadcast_to(np.asarray(x, np.float64), shape))
         got[...] = -1.0
     assert np.array_equal(base, np.arange(12.0).reshape(3, 4))  # inputs untouched
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_below_angle_is_certain(seed: int) -> None:
+    """The roll kernel's skip test: whenever it says atan2(y, x) is below an angle (given by
+    its tangent, as the kernel keeps it), the C library's and numpy's atan2 agree that it is
+    not above; checked on near ties (y / x within a few margins of the tangent), zeros of
+    either sign and angles up to the largest the kernel skips at."""
+    from shared.contact_kernels import _ROLL_SKIP_MAX, _ROLL_SKIP_REL, _below_angle
+
+    rng = np.random.default_rng(210 + seed)
+    n = 20000
+    best = rng.uniform(-_ROLL_SKIP_MAX, _ROLL_SKIP_MAX, n)
+    best[: n // 10] = rng.choice([0.0, -0.0, 1e-17, -1e-17], n // 10)
+    x = rng.uniform(1e-3, 0.2, n)
+    tan_best = np.tan(best)
+    rel = rng.uniform(-5.0, 5.0, n) * _ROLL_SKIP_REL
+    y = x * tan_best * (1.0 + rel) + rng.choice([0.0, 1e-300, -1e-300], n)
+    y[::7] = rng.choice([0.0, -0.0], y[::7].size)
+    skipped = 0
+    for yi, xi, ti, bi in zip(y, x, tan_best, best, strict=True):
+        if _below_angle(yi, xi, ti):
+            skipped += 1
+            assert math.atan2(yi, xi) <= bi and float(np.arctan2(yi, xi)) <= bi
+    assert 0.2 * n < skipped < 0.8 * n
+    assert not _below_angle(-1.0, 1.0, math.nan)  # no angle yet: never skipped
