@@ -68,7 +68,19 @@ def block_max(d: FloatArray, size: int) -> FloatArray:
     """The highest D of each ``size`` x ``size`` block of cells, (ceil(rows / size),
     ceil(cols / size)): block (i, j) holds the cells [i size, (i + 1) size) x [j size,
     (j + 1) size). Unknown cells count as the blocking height _BIG, as do the cells past the
-    grid's edge in the last blocks (as every cell outside the grid does)."""
+    grid's edge in the last blocks (as every cell outside the grid does). A compiled loop
+    over the cells (``shared.contact_kernels.block_max_kernel``)."""
+    from shared.contact_kernels import block_max_kernel
+
+    rows, cols = d.shape
+    out = np.empty((-(-rows // size), -(-cols // size)))
+    block_max_kernel(np.ascontiguousarray(d, dtype=np.float64), int(size), out)
+    return out
+
+
+def block_max_numpy(d: FloatArray, size: int) -> FloatArray:
+    """``block_max`` with numpy (a padded copy reshaped into blocks): the reference the tests
+    compare against."""
     rows, cols = d.shape
     br, bc = -(-rows // size), -(-cols // size)
     pad = np.full((br * size, bc * size), _BIG)
@@ -657,4 +669,7 @@ def warm_up() -> float:
         none, one, yes, yes, k, np.zeros((4, 1), np.intp), one, np.zeros(1, np.int16), yes, k, k,
         np.empty(1), np.empty(1, np.int16), np.empty(1, bool), np.empty(1, bool), np.empty(1),
     )  # fmt: skip
+    from shared.planner_kernels import flipper_variants_kernel
+
+    flipper_variants_kernel(np.zeros((1, 4, 1)), np.ones((1, 4, 1), bool), np.empty((1, 4)), yes)
     return time.perf_counter() - t0

@@ -237,6 +237,28 @@ def _row_span(
 
 
 @njit(cache=True, nogil=True)
+def block_max_kernel(d: np.ndarray, size: int, out: np.ndarray) -> None:
+    """``shared.contact.block_max`` of the grid d (rows, cols) in blocks of size x size:
+    writes out (ceil(rows / size), ceil(cols / size)), unknown (NaN) cells and the cells
+    past the grid's edge counting as _BIG."""
+    rows, cols = d.shape
+    brows, bcols = out.shape
+    for i in range(brows):
+        for j in range(bcols):
+            past_edge = (i + 1) * size > rows or (j + 1) * size > cols
+            out[i, j] = _BIG if past_edge else -np.inf
+    for r in range(rows):
+        i = r // size
+        for c in range(cols):
+            v = d[r, c]
+            if math.isnan(v):
+                v = _BIG
+            j = c // size
+            if v > out[i, j]:
+                out[i, j] = v
+
+
+@njit(cache=True, nogil=True)
 def segment_gaps_kernel(
     d: np.ndarray,
     h: float,

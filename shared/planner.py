@@ -1069,13 +1069,18 @@ def _flipper_variants(
     children: options ``opt`` (C, 4, V) of the flippers alpha_l, alpha_r, beta_l, beta_r and
     whether each is allowed ``opt_ok`` (C, 4, V). Returns the flipper angles (V * V * C, 4)
     and whether all four are allowed (V * V * C,), variant-major: variant (vf, vr) = vf V + vr
-    holds rows [(vf V + vr) C, (vf V + vr + 1) C)."""
-    nv = opt.shape[2]
-    vf = np.repeat(np.arange(nv), nv)
-    vr = np.tile(np.arange(nv), nv)
-    ang = np.concatenate([opt[:, :2, vf], opt[:, 2:, vr]], axis=1)  # (C, 4, V * V)
-    ok = np.concatenate([opt_ok[:, :2, vf], opt_ok[:, 2:, vr]], axis=1).all(axis=1)
-    return ang.transpose(2, 0, 1).reshape(-1, 4), ok.T.reshape(-1)
+    holds rows [(vf V + vr) C, (vf V + vr + 1) C). A compiled copy
+    (``shared.planner_kernels.flipper_variants_kernel``); ``_flipper_variants_loop`` is the
+    reference."""
+    from shared.planner_kernels import flipper_variants_kernel
+
+    c, _, nv = opt.shape
+    ang = np.empty((nv * nv * c, 4))
+    ok = np.empty(nv * nv * c, bool)
+    flipper_variants_kernel(
+        np.ascontiguousarray(opt, np.float64), np.ascontiguousarray(opt_ok, np.bool_), ang, ok
+    )
+    return ang, ok
 
 
 def _flipper_variants_loop(

@@ -119,17 +119,25 @@ def test_roll_kernel_equals_numpy(seed: int) -> None:
 
 
 def test_block_max_equals_brute_force() -> None:
+    """The compiled block maxima equal the brute force and numpy's padded reshape, with
+    unknown cells, infinities, blocks past the edge and sizes that do and do not divide."""
+    from shared.contact import block_max_numpy
+
     rng = np.random.default_rng(7)
     d = rng.uniform(-0.1, 0.1, (37, 50))
     d[rng.random(d.shape) < 0.05] = np.nan
+    d[rng.random(d.shape) < 0.01] = -np.inf
+    d[5, 7] = np.inf
     for size in (1, 3, 8, 64):
         got = block_max(d, size)
+        assert np.array_equal(got, block_max_numpy(d, size))
         assert got.shape == (-(-37 // size), -(-50 // size))
         for i in range(got.shape[0]):
             for j in range(got.shape[1]):
                 cells = d[i * size : (i + 1) * size, j * size : (j + 1) * size]
                 pad = cells.shape != (size, size)  # past the edge: blocking
-                want = 1.0e3 if (pad or np.isnan(cells).any()) else cells.max()
+                known = np.where(np.isnan(cells), 1.0e3, cells).max()
+                want = max(known, 1.0e3) if pad else known
                 assert got[i, j] == want
 
 
