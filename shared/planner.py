@@ -592,12 +592,11 @@ class Planner:
         # identical children (same pose and flippers from different parents): keep the one
         # whose parent has the lowest accumulated cost
         order = np.argsort(prev.total[p_], kind="stable")
-        key = np.column_stack([m_[order], np.round(ang[order], 9)])
-        first, _ = _unique_rows(key)
-        sel = order[np.sort(first)]
+        rows, ids = _option_flipper_ids(opt, mi)
+        sel = _first_of_each(order, ids, [r.shape[0] for r in rows])
         q = poses[m_[sel]]
         q[:, fl] = ang[sel]
-        return q, p_[sel], m_[sel], f_[sel], _option_flipper_keys(opt, mi, sel)
+        return q, p_[sel], m_[sel], f_[sel], (rows, [ids[sel, j] for j in range(4)])
 
     def _select(
         self,
@@ -1030,23 +1029,63 @@ def _flipper_keys(children: FloatArray, pose_of: NDArray[np.intp]) -> _FlipperKe
     return rows, invs
 
 
-def _option_flipper_keys(
-    opt: FloatArray, pose: NDArray[np.intp], slot: NDArray[np.intp]
-) -> _FlipperKeys:
-    """``_flipper_keys`` of children made by ``_flipper_variants`` of the options ``opt``
-    (C0, 4, V) of C0 (parent, pose) pairs of poses ``pose`` (C0,): child i is the variant
-    row ``slot[i]`` ((vf V + vr) C0 + pair), and every variant of every pair is a child or
-    has an identical one among them (so each flipper's distinct (pose, angle) rows are
-    those of its options). Found from the C0 V options instead of the children, of which
-    there are up to V times more."""
+def _option_flipper_ids(
+    opt: FloatArray, pose: NDArray[np.intp]
+) -> tuple[list[FloatArray], NDArray[np.intp]]:
+    """The flippers' distinct (pose, angle rounded to 1e-9) rows of the variants
+    (``_flipper_variants``) of the options ``opt`` (C0, 4, V) of C0 (parent, pose) pairs of
+    poses ``pose`` (C0,): per flipper, its rows (U_j, 2) in ``_unique_rows``' order, found
+    from the C0 V options instead of the V V C0 variants; and each variant row's row of each
+    flipper (V V C0, 4). Children that are variants, with every variant a child or identical
+    to one, have these rows as their ``_flipper_keys``."""
     c0, _, nv = opt.shape
     options = np.zeros((c0 * nv, NQ))
     options[:, list(FLIPPERS)] = opt.transpose(0, 2, 1).reshape(-1, 4)  # row pair V + v
     rows, inv_opt = _flipper_keys(options, np.repeat(pose, nv))
+    slot = np.arange(nv * nv * c0)
     pair, variant = slot % c0, slot // c0
     front, rear = pair * nv + variant // nv, pair * nv + variant % nv
-    invs = [inv_opt[j][front if j < 2 else rear] for j in range(4)]
-    return rows, invs
+    ids = np.column_stack([inv_opt[j][front if j < 2 else rear] for j in range(4)])
+    return rows, ids
+
+
+def _option_flipper_keys(
+    opt: FloatArray, pose: NDArray[np.intp], slot: NDArray[np.intp]
+) -> _FlipperKeys:
+    """``_flipper_keys`` of children made by ``_flipper_variants`` of the options ``opt``
+    (C0, 4, V) of poses ``pose`` (C0,): child i is the variant row ``slot[i]`` ((vf V + vr)
+    C0 + pair), every variant of every pair a child or identical to one
+    (``_option_flipper_ids``)."""
+    rows, ids = _option_flipper_ids(opt, pose)
+    return rows, [ids[slot, j] for j in range(4)]
+
+
+def _first_of_each(
+    order: NDArray[np.intp], ids: NDArray[np.intp], sizes: list[int]
+) -> NDArray[np.intp]:
+    """The first of each group of identical variants in ``order`` (V V C0,), in their order
+    of position there: variants are identical when their four flippers' rows ``ids``
+    (V V C0, 4; flipper j's < ``sizes[j]``) are, that is, the same pose and the same rounded
+    angles. What ``_unique_rows`` of (pose, rounded angles) gives (``_first_of_each_rows``,
+    the reference), from one integer per variant."""
+    if float(np.prod(np.asarray(sizes, np.float64))) >= 2.0**62:  # one integer would overflow
+        first, _ = _unique_rows(ids[order].astype(np.float64))
+        return order[np.sort(first)]
+    code = np.zeros(ids.shape[0], np.int64)
+    for j in range(4):
+        code = code * sizes[j] + ids[:, j]
+    _, first = np.unique(code[order], return_index=True)
+    return order[np.sort(first)]
+
+
+def _first_of_each_rows(
+    order: NDArray[np.intp], pose: NDArray[np.intp], ang: FloatArray
+) -> NDArray[np.intp]:
+    """``_first_of_each`` from the variants' poses (V V C0,) and flipper angles (V V C0, 4)
+    by ``_unique_rows``: the reference the tests compare with."""
+    key = np.column_stack([pose[order], np.round(ang[order], 9)])
+    first, _ = _unique_rows(key)
+    return order[np.sort(first)]
 
 
 def _flipper_keys_apart(

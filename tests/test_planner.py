@@ -496,3 +496,33 @@ def test_option_flipper_keys_equal_the_childrens(seed: int) -> None:
             assert np.array_equal(rows[j], want_rows[j])
             assert np.array_equal(invs[j], want_invs[j])
         assert c0 == 1 or slot.size < ang.shape[0]  # identical children were dropped
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_first_of_each_equals_unique_rows(seed: int) -> None:
+    """The first of each group of identical flipper variants, found from one integer per
+    variant (and, past the integers' range, from the rows of flipper row indices), is what
+    ``_unique_rows`` of (pose, rounded angles) gives: options repeated across pairs of one
+    pose and equal up to the rounding, variants in an order with ties."""
+    from shared.planner import (
+        _first_of_each,
+        _first_of_each_rows,
+        _flipper_variants,
+        _option_flipper_ids,
+    )
+
+    rng = np.random.default_rng(150 + seed)
+    for c0, m, nv in ((1, 1, 1), (12, 3, 6), (90, 7, 6)):
+        opt = rng.integers(-3, 4, (c0, 4, nv)) * 0.1
+        opt[rng.random(opt.shape) < 0.2] += 1e-12  # the same angle after rounding
+        opt[rng.random(opt.shape) < 0.05] = -0.0
+        pose = rng.integers(0, m, c0)
+        ang, _ = _flipper_variants(opt, np.ones(opt.shape, bool))
+        pose_of = np.tile(pose, nv * nv)
+        order = np.argsort(rng.integers(0, 5, ang.shape[0]), kind="stable")
+        rows, ids = _option_flipper_ids(opt, pose)
+        want = _first_of_each_rows(order, pose_of, ang)
+        sizes = [r.shape[0] for r in rows]
+        assert np.array_equal(_first_of_each(order, ids, sizes), want)
+        assert np.array_equal(_first_of_each(order, ids, [2**16] * 4), want)  # no integer
+        assert c0 == 1 or want.size < ang.shape[0]  # identical variants were dropped
