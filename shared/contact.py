@@ -669,7 +669,8 @@ def warm_up() -> float:
         none, one, yes, yes, k, np.zeros((4, 1), np.intp), one, np.zeros(1, np.int16), yes, k, k,
         np.empty(1), np.empty(1, np.int16), np.empty(1, bool), np.empty(1, bool), np.empty(1),
     )  # fmt: skip
-    from shared.planner_kernels import flipper_variants_kernel
+    from shared.planner_kernels import flipper_variants_kernel, tiled_order_kernel
 
     flipper_variants_kernel(np.zeros((1, 4, 1)), np.ones((1, 4, 1), bool), np.empty((1, 4)), yes)
+    tiled_order_kernel(none, np.array([0, 1], np.intp), 1, np.empty(1, np.intp))
     return time.perf_counter() - t0

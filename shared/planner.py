@@ -591,7 +591,7 @@ class Planner:
         f_ = np.where(pose_bad[m_], CODE["flipper_above_limit"], f_).astype(np.int16)
         # identical children (same pose and flippers from different parents): keep the one
         # whose parent has the lowest accumulated cost
-        order = np.argsort(prev.total[p_], kind="stable")
+        order = _tiled_stable_order(prev.total[pi], nvar)
         rows, ids = _option_flipper_ids(opt, mi)
         sel = _first_of_each(order, ids, [r.shape[0] for r in rows])
         q = poses[m_[sel]]
@@ -1058,6 +1058,27 @@ def _option_flipper_keys(
     (``_option_flipper_ids``)."""
     rows, ids = _option_flipper_ids(opt, pose)
     return rows, [ids[slot, j] for j in range(4)]
+
+
+def _tiled_stable_order(values: FloatArray, n_tiles: int) -> NDArray[np.intp]:
+    """``np.argsort(np.tile(values, n_tiles), kind="stable")`` (``values`` (C,)), from the
+    stable order of the C values alone (``_tiled_stable_order_numpy``: the reference) in a
+    compiled loop (``shared.planner_kernels.tiled_order_kernel``); NaNs, sorted last, tie."""
+    from shared.planner_kernels import tiled_order_kernel
+
+    pair_order = np.argsort(values, kind="stable")
+    v = values[pair_order]
+    tie = (v[1:] == v[:-1]) | (np.isnan(v[1:]) & np.isnan(v[:-1]))
+    starts = np.flatnonzero(np.r_[True, ~tie, True])
+    out = np.empty(n_tiles * values.shape[0], np.intp)
+    tiled_order_kernel(pair_order.astype(np.intp), starts.astype(np.intp), int(n_tiles), out)
+    return out
+
+
+def _tiled_stable_order_numpy(values: FloatArray, n_tiles: int) -> NDArray[np.intp]:
+    """``_tiled_stable_order`` by numpy's stable argsort: the reference the tests compare
+    with."""
+    return np.asarray(np.argsort(np.tile(values, n_tiles), kind="stable"), np.intp)
 
 
 def _first_of_each(

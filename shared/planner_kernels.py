@@ -32,3 +32,20 @@ def flipper_variants_kernel(
                 ok[r] = (
                     opt_ok[i, 0, vf] and opt_ok[i, 1, vf] and opt_ok[i, 2, vr] and opt_ok[i, 3, vr]
                 )
+
+
+@njit(cache=True, nogil=True)
+def tiled_order_kernel(
+    pair_order: np.ndarray, group_start: np.ndarray, n_tiles: int, out: np.ndarray
+) -> None:
+    """``np.argsort(np.tile(t, n_tiles), kind="stable")`` from the C values' own stable order
+    ``pair_order`` (C,) and the starts of its runs of equal values ``group_start`` (G + 1,,
+    the last C): per run of equal values (or NaNs), tile by tile, its entries in their order (which
+    is by index, the sort being stable). Writes out (n_tiles C,)."""
+    c = pair_order.shape[0]
+    k = 0
+    for g in range(group_start.shape[0] - 1):
+        for v in range(n_tiles):
+            for t in range(group_start[g], group_start[g + 1]):
+                out[k] = v * c + pair_order[t]
+                k += 1

@@ -526,3 +526,20 @@ def test_first_of_each_equals_unique_rows(seed: int) -> None:
         assert np.array_equal(_first_of_each(order, ids, sizes), want)
         assert np.array_equal(_first_of_each(order, ids, [2**16] * 4), want)  # no integer
         assert c0 == 1 or want.size < ang.shape[0]  # identical variants were dropped
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_tiled_stable_order_equals_argsort(seed: int) -> None:
+    """The children's order by their parents' accumulated cost, from the parents' order
+    alone, is numpy's stable argsort of the tiled costs: many ties, -0.0 beside 0.0, one
+    value and one tile, and NaN."""
+    from shared.planner import _tiled_stable_order, _tiled_stable_order_numpy
+
+    rng = np.random.default_rng(170 + seed)
+    for c, tiles in ((1, 1), (1, 36), (40, 1), (150, 36)):
+        values = rng.integers(0, 6, c) * 0.25
+        values[rng.random(c) < 0.1] = -0.0
+        if seed == 3:
+            values[rng.random(c) < 0.1] = np.nan
+        got = _tiled_stable_order(values, tiles)
+        assert np.array_equal(got, _tiled_stable_order_numpy(values, tiles))
