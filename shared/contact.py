@@ -74,7 +74,9 @@ def block_max(d: FloatArray, size: int) -> FloatArray:
 
     rows, cols = d.shape
     out = np.empty((-(-rows // size), -(-cols // size)))
-    block_max_kernel(np.ascontiguousarray(d, dtype=np.float64), int(size), out)
+    cells = np.ascontiguousarray(d, dtype=np.float64).view()
+    cells.flags.writeable = False  # one array type, writable or not: one compilation
+    block_max_kernel(cells, int(size), out)
     return out
 
 
