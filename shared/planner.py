@@ -1049,17 +1049,6 @@ def _option_flipper_ids(
     return rows, ids
 
 
-def _option_flipper_keys(
-    opt: FloatArray, pose: NDArray[np.intp], slot: NDArray[np.intp]
-) -> _FlipperKeys:
-    """``_flipper_keys`` of children made by ``_flipper_variants`` of the options ``opt``
-    (C0, 4, V) of poses ``pose`` (C0,): child i is the variant row ``slot[i]`` ((vf V + vr)
-    C0 + pair), every variant of every pair a child or identical to one
-    (``_option_flipper_ids``)."""
-    rows, ids = _option_flipper_ids(opt, pose)
-    return rows, [ids[slot, j] for j in range(4)]
-
-
 def _tiled_stable_order(values: FloatArray, n_tiles: int) -> NDArray[np.intp]:
     """``np.argsort(np.tile(values, n_tiles), kind="stable")`` (``values`` (C,)), from the
     stable order of the C values alone (``_tiled_stable_order_numpy``: the reference) in a

@@ -465,7 +465,7 @@ def test_combine_children_parts_equals_numpy(seed: int) -> None:
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_option_flipper_keys_equal_the_childrens(seed: int) -> None:
+def test_option_flipper_ids_give_the_childrens_keys(seed: int) -> None:
     """The children's flipper keys found from their flipper options equal ``_flipper_keys``
     of the children themselves, bit for bit: options with repeated values (also across
     pairs of one pose) and angles equal up to the rounding, the identical children deduped
@@ -474,7 +474,7 @@ def test_option_flipper_keys_equal_the_childrens(seed: int) -> None:
     from shared.planner import (
         _flipper_keys,
         _flipper_variants,
-        _option_flipper_keys,
+        _option_flipper_ids,
         _unique_rows,
     )
 
@@ -490,7 +490,8 @@ def test_option_flipper_keys_equal_the_childrens(seed: int) -> None:
         slot = order[np.sort(first)]
         children = np.zeros((slot.size, 10))
         children[:, list(FLIPPERS)] = ang[slot]
-        rows, invs = _option_flipper_keys(opt, pose, slot)
+        rows, ids = _option_flipper_ids(opt, pose)
+        invs = [ids[slot, j] for j in range(4)]
         want_rows, want_invs = _flipper_keys(children, pose_of[slot])
         for j in range(4):
             assert np.array_equal(rows[j], want_rows[j])
