@@ -68,7 +68,21 @@ def block_max(d: FloatArray, size: int) -> FloatArray:
     """The highest D of each ``size`` x ``size`` block of cells, (ceil(rows / size),
     ceil(cols / size)): block (i, j) holds the cells [i size, (i + 1) size) x [j size,
     (j + 1) size). Unknown cells count as the blocking height _BIG, as do the cells past the
-    grid's edge in the last blocks (as every cell outside the grid does)."""
+    grid's edge in the last blocks (as every cell outside the grid does). A compiled loop
+    over the cells (``shared.contact_kernels.block_max_kernel``)."""
+    from shared.contact_kernels import block_max_kernel
+
+    rows, cols = d.shape
+    out = np.empty((-(-rows // size), -(-cols // size)))
+    cells = np.ascontiguousarray(d, dtype=np.float64).view()
+    cells.flags.writeable = False  # one array type, writable or not: one compilation
+    block_max_kernel(cells, int(size), out)
+    return out
+
+
+def block_max_numpy(d: FloatArray, size: int) -> FloatArray:
+    """``block_max`` with numpy (a padded copy reshaped into blocks): the reference the tests
+    compare against."""
     rows, cols = d.shape
     br, bc = -(-rows // size), -(-cols // size)
     pad = np.full((br * size, bc * size), _BIG)
@@ -647,8 +661,18 @@ def warm_up() -> float:
     tilted_first_contact(g, p, x, z, 0.02, np.array([-1.0]), np.array([1.0]))
     vertical_first_contact(g, p, np.array([1.0, 0.0]), 0.02, 0.01)
     roll_first_contact(g, p, x, y, 0.02, 0.02, np.array([1.0]), 0.01)
-    from shared.stability_kernels import group_max_kernel, margins_kernel
+    from shared.stability_kernels import children_parts_kernel, group_max_kernel, margins_kernel
 
     margins_kernel(np.zeros((1, 1, 2)), np.ones((1, 1), bool), np.zeros((1, 2)), np.empty(1))
     group_max_kernel(np.zeros((1, 2)), np.zeros(1, np.intp), np.full((1, 2), -np.inf))
+    one, k = np.zeros(1), np.zeros((1, 2))
+    yes, none = np.ones(1, bool), np.zeros(1, np.intp)
+    children_parts_kernel(
+        none, one, yes, yes, k, np.zeros((4, 1), np.intp), one, np.zeros(1, np.int16), yes, k, k,
+        np.empty(1), np.empty(1, np.int16), np.empty(1, bool), np.empty(1, bool), np.empty(1),
+    )  # fmt: skip
+    from shared.planner_kernels import flipper_variants_kernel, tiled_order_kernel
+
+    flipper_variants_kernel(np.zeros((1, 4, 1)), np.ones((1, 4, 1), bool), np.empty((1, 4)), yes)
+    tiled_order_kernel(none, np.array([0, 1], np.intp), 1, np.empty(1, np.intp))
     return time.perf_counter() - t0

@@ -26,8 +26,8 @@ from shared.checks import (
     Checker,
     PartEval,
     cog_xy,
-    exact_margins,
     first_failure,
+    margins_from_parts,
 )
 from shared.contact import Grid, roll_first_contact, tilted_first_contact, vertical_first_contact
 from shared.elevation import ElevationMap
@@ -261,17 +261,20 @@ class Planner:
             sub_base = (base[0].subset(idx), base[1].subset(idx), base[2].subset(idx))
             sub_sk = sk.take(idx)
             contacts, blocked = self._flipper_contacts(sub, sub_sk)
-            children, parent, pose_of, tfail = self._children(sub, contacts, blocked, prev)
+            children, parent, pose_of, tfail, keys = self._children(sub, contacts, blocked, prev)
             if children.shape[0] == 0:
                 worst = max(worst, int(tfail.max()) if tfail.size else 0)
                 continue
-            a = self._assess_children(sub, sub_sk, pcost[idx], sub_base, children, pose_of, tfail)
+            a = self._assess_children(
+                sub, sub_sk, pcost[idx], sub_base, children, pose_of, tfail, keys
+            )
             n_children += children.shape[0]
             good = np.nonzero(a.fail == 0)[0]
             if good.size == 0:
                 worst = max(worst, int(a.fail.max()))
                 continue
-            self._select(sel, children, parent, a, good, prev, stats, width)
+            poses_of = _PoseParts(sub_sk, sub_base, pose_of)
+            self._select(sel, children, parent, a, good, prev, stats, width, poses_of)
         return worst, n_children
 
     def _assess_children(
@@ -283,32 +286,24 @@ class Planner:
         children: FloatArray,
         pose_of: NDArray[np.intp],
         tfail: NDArray[np.int16],
+        keys: _FlipperKeys,
     ) -> Assessment:
         """Every configuration check of the children, from per-pose and per-flipper parts
         (``sk``: the poses' skeletons, of which the flipper-independent points are used;
-        ``pose_cost``: the poses' ``Checker.cost``)."""
+        ``pose_cost``: the poses' ``Checker.cost``; ``keys``: the children's
+        ``_flipper_keys``)."""
         ck = self.checker
-        left, right, belly = base
-        clear = np.minimum(np.minimum(left.clearance, right.clearance), belly.clearance)[pose_of]
-        sup_l = left.touch[pose_of].copy()
-        sup_r = right.touch[pose_of].copy()
-        sf = np.maximum(np.maximum(left.support, right.support), belly.support)[pose_of]
-        ffail = np.zeros(children.shape[0], np.int16)
         # each flipper's distinct (pose, angle): their segments evaluated in one call
         segs = []
-        distinct, invs = _flipper_keys(children, pose_of)
+        distinct, invs = keys
         for j, rows in enumerate(distinct):
             piv, tip = ck.flipper_segment(sk.take(rows[:, 0].astype(np.intp)), j, rows[:, 1])
             segs.append((piv, tip, 1))
-        for j, (part, inv) in enumerate(zip(ck.parts_of(segs), invs, strict=True)):
-            clear = np.minimum(clear, part.clearance[inv])
-            ffail = np.where(ffail == 0, part.fail[inv], ffail).astype(np.int16)
-            if j in (0, 2):
-                sup_l |= part.touch[inv]
-            else:
-                sup_r |= part.touch[inv]
-            sf = np.maximum(sf, part.support[inv])
-        margin = (sf - cog_xy(ck, poses)[pose_of] @ ck.dirs.T).min(axis=1)
+        flippers = ck.parts_of(segs)
+        cog_proj = cog_xy(ck, poses)[pose_of] @ ck.dirs.T  # (C, K), the children's rows
+        clear, ffail, sup_l, sup_r, margin = _combine_children_parts(
+            base, flippers, invs, pose_of, cog_proj
+        )
         fail = tfail.copy()
         rng = ck.ranges(children)
         for extra in (rng, ffail):
@@ -553,9 +548,10 @@ class Planner:
         contacts: FloatArray,
         blocked: NDArray[np.bool_],
         prev: _Beam | None,
-    ) -> tuple[FloatArray, NDArray[np.intp], NDArray[np.intp], NDArray[np.int16]]:
+    ) -> tuple[FloatArray, NDArray[np.intp], NDArray[np.intp], NDArray[np.int16], _FlipperKeys]:
         """Children (C, NQ) of every (parent, pose, flipper variant): their parent and pose
-        indices and their failed transition or flipper check (0 = ok so far)."""
+        indices, their failed transition or flipper check (0 = ok so far) and their
+        flippers' distinct (pose, angle) rows (``_flipper_keys``)."""
         m = poses.shape[0]
         fl = list(FLIPPERS)
         pose_bad = np.asarray(blocked.any(axis=1), dtype=bool)
@@ -563,7 +559,7 @@ class Planner:
             q = poses.copy()
             q[:, fl] = contacts
             fail = np.where(pose_bad, CODE["flipper_above_limit"], 0).astype(np.int16)
-            return q, np.full(m, -1, np.intp), np.arange(m), fail
+            return q, np.full(m, -1, np.intp), np.arange(m), fail, _flipper_keys(q, np.arange(m))
         b = prev.q.shape[0]
         pi = np.repeat(np.arange(b), m)
         mi = np.tile(np.arange(m), b)
@@ -574,7 +570,8 @@ class Planner:
         keep = tfail == 0
         pi, mi, qa = pi[keep], mi[keep], qa[keep]
         if pi.size == 0:
-            return np.zeros((0, NQ)), np.zeros(0, np.intp), np.zeros(0, np.intp), tfail[~keep][:1]
+            none = np.zeros(0, np.intp)
+            return np.zeros((0, NQ)), none, none, tfail[~keep][:1], ([], [])
         rate = self.cfg.max_step_flipper(self.robot.limits.flipper_rate)
         hi = self.robot.limits.flipper_max
         c = contacts[mi]
@@ -594,13 +591,12 @@ class Planner:
         f_ = np.where(pose_bad[m_], CODE["flipper_above_limit"], f_).astype(np.int16)
         # identical children (same pose and flippers from different parents): keep the one
         # whose parent has the lowest accumulated cost
-        order = np.argsort(prev.total[p_], kind="stable")
-        key = np.column_stack([m_[order], np.round(ang[order], 9)])
-        first, _ = _unique_rows(key)
-        sel = order[np.sort(first)]
+        order = _tiled_stable_order(prev.total[pi], nvar)
+        rows, ids = _option_flipper_ids(opt, mi)
+        sel = _first_of_each(order, ids, [r.shape[0] for r in rows])
         q = poses[m_[sel]]
         q[:, fl] = ang[sel]
-        return q, p_[sel], m_[sel], f_[sel]
+        return q, p_[sel], m_[sel], f_[sel], (rows, [ids[sel, j] for j in range(4)])
 
     def _select(
         self,
@@ -612,9 +608,11 @@ class Planner:
         prev: _Beam | None,
         stats: dict[str, float],
         width: int,
+        poses_of: _PoseParts,
     ) -> None:
         """Add the best candidates to ``sel``: one per bucket (``_buckets``), each with a
-        clean sweep from its parent, until ``width`` are chosen."""
+        clean sweep from its parent, until ``width`` are chosen (``poses_of``: the
+        children's poses, their skeletons and base parts)."""
         cfg = self.cfg
         cost = a.cost[good]
         roll = np.abs(children[good, ROLL])
@@ -651,21 +649,39 @@ class Planner:
                 break
             idx = cand[np.asarray(batch)]
             # the support-function margin is an estimate: confirm it exactly
-            ok = exact_margins(self.checker, children[idx]) >= cfg.min_stability_margin
-            if prev is not None and ok.any():
-                sw = self.checker.sweep_ok(prev.q[parent[idx[ok]]], children[idx[ok]])
-                stats["sweeps"] += int(ok.sum())
-                sel.sweep_failed += int((~sw).sum())
-                ok[np.nonzero(ok)[0][~sw]] = False
+            margins = self._exact_margins(children[idx], poses_of, idx)
+            ok = margins >= cfg.min_stability_margin
+            # "sweeps" counts the candidates offered to the sweep check; each is swept only
+            # when it would enter the beam (``_LazySweeps``), which chooses the same ones
+            stats["sweeps"] += int(ok.sum()) if prev is not None else 0
+            sweeps = _LazySweeps(self.checker, prev, parent[idx], children[idx], ok)
             for j, p in enumerate(batch):
                 key = tuple(bucket[p].tolist())
-                if ok[j] and key not in sel.taken and sel.room(width, rank[p]):
+                if (
+                    ok[j]
+                    and key not in sel.taken
+                    and sel.room(width, rank[p])
+                    and sweeps.clean(j, max(1, width - len(sel.q)), sel)
+                ):
                     sel.taken.add(key)
                     sel.last_rank = rank[p]
                     c = int(cand[p])
                     sel.q.append(children[c])
                     sel.parent.append(int(parent[c]))
                     sel.cost.append(float(a.cost[c]))
+
+    def _exact_margins(
+        self, children: FloatArray, poses_of: _PoseParts, idx: NDArray[np.intp]
+    ) -> FloatArray:
+        """``exact_margins`` of the children ``idx`` (their rows ``children`` (C, NQ)): the
+        touching points of their poses' base parts, evaluated once per pose, and of their
+        flippers, evaluated here."""
+        ck = self.checker
+        rows = poses_of.pose_of[idx]
+        sk = poses_of.sk.take(rows)
+        segs = [(*ck.flipper_segment(sk, j, children[:, col]), 1) for j, col in enumerate(FLIPPERS)]
+        parts = [p.subset(rows) for p in poses_of.base] + ck.parts_of(segs, support=False)
+        return margins_from_parts(parts, cog_xy(ck, children))
 
     # ----------------------------------------------------------------------------------------
     def _backtrack(self, beams: list[_Beam], last: int) -> FloatArray:
@@ -807,12 +823,137 @@ class _Selection:
         )
 
 
+class _LazySweeps:
+    """The sweep checks (``Checker.sweep_ok``) of one batch of B candidates, from their
+    parents in ``prev``, done only when asked for: candidate j's verdict is found together
+    with those of the next candidates that may be needed, in one call. Candidates asked for
+    in batch order get exactly the verdicts a sweep of the whole batch gives (each
+    transition's verdict is its own), so the beam takes the same ones; fewer are swept."""
+
+    def __init__(
+        self,
+        checker: Checker,
+        prev: _Beam | None,
+        parent: NDArray[np.intp],
+        children: FloatArray,
+        offered: NDArray[np.bool_],
+    ) -> None:
+        self._checker = checker
+        self._prev = prev
+        self._parent = parent  # (B,) index into prev
+        self._children = children  # (B, NQ)
+        self._offered = offered  # (B,) candidates that may be swept
+        self._done = np.zeros(offered.size, bool)
+        self._ok = np.zeros(offered.size, bool)
+
+    def clean(self, j: int, wanted: int, sel: _Selection) -> bool:
+        """Whether candidate j (offered) sweeps clean from its parent; when not known yet, the
+        sweeps of j and of the next offered candidates, ``wanted`` in all, are checked (the
+        failures counted in ``sel.sweep_failed``). Always clean without a previous beam."""
+        if self._prev is None:
+            return True
+        if not self._done[j]:
+            todo = np.nonzero(self._offered & ~self._done)[0]
+            todo = todo[todo >= j][:wanted]
+            sw = self._checker.sweep_ok(self._prev.q[self._parent[todo]], self._children[todo])
+            self._done[todo] = True
+            self._ok[todo] = sw
+            sel.sweep_failed += int((~sw).sum())
+        return bool(self._ok[j])
+
+
+@dataclass(frozen=True)
+class _PoseParts:
+    """The poses of a batch of children: the poses' skeletons and base parts (left track,
+    right track, belly; each of P poses) and each child's pose (C,)."""
+
+    sk: Skeleton
+    base: tuple[PartEval, PartEval, PartEval]
+    pose_of: NDArray[np.intp]
+
+
 @dataclass(frozen=True)
 class _Leg:
     start: FloatArray
     d: FloatArray
     yaw: float
     length: float
+
+
+_ChildParts = tuple[FloatArray, NDArray[np.int16], NDArray[np.bool_], NDArray[np.bool_], FloatArray]
+
+
+def _combine_children_parts(
+    base: tuple[PartEval, PartEval, PartEval],
+    flippers: list[PartEval],
+    invs: list[NDArray[np.intp]],
+    pose_of: NDArray[np.intp],
+    cog_proj: FloatArray,
+) -> _ChildParts:
+    """C children's clearance, first failed flipper check, left and right support (C,) and
+    support-function margin (C,) from their poses' base parts (left track, right track,
+    belly; of P poses, ``pose_of`` (C,)) and their flippers' parts (alpha_l, alpha_r,
+    beta_l, beta_r; each child's row ``invs[j]`` (C,)); ``cog_proj`` (C, K): the centres of
+    gravity projected on the support directions. One compiled loop
+    (``shared.stability_kernels.children_parts_kernel``); ``_combine_children_parts_numpy``
+    is the reference."""
+    from shared.stability_kernels import children_parts_kernel
+
+    left, right, belly = base
+    c = pose_of.shape[0]
+    offsets = np.cumsum([0] + [f.clearance.shape[0] for f in flippers[:-1]])
+    inv = np.ascontiguousarray(np.stack(invs) + offsets[:, None], np.intp)
+    clear = np.empty(c)
+    ffail = np.empty(c, np.int16)
+    sup_l = np.empty(c, bool)
+    sup_r = np.empty(c, bool)
+    margin = np.empty(c)
+    children_parts_kernel(
+        np.ascontiguousarray(pose_of, np.intp),
+        np.minimum(np.minimum(left.clearance, right.clearance), belly.clearance),
+        np.ascontiguousarray(left.touch),
+        np.ascontiguousarray(right.touch),
+        np.maximum(np.maximum(left.support, right.support), belly.support),
+        inv,
+        np.concatenate([f.clearance for f in flippers]),
+        np.concatenate([f.fail for f in flippers]).astype(np.int16),
+        np.concatenate([f.touch for f in flippers]),
+        np.ascontiguousarray(np.concatenate([f.support for f in flippers]), np.float64),
+        np.ascontiguousarray(cog_proj, np.float64),
+        clear,
+        ffail,
+        sup_l,
+        sup_r,
+        margin,
+    )
+    return clear, ffail, sup_l, sup_r, margin
+
+
+def _combine_children_parts_numpy(
+    base: tuple[PartEval, PartEval, PartEval],
+    flippers: list[PartEval],
+    invs: list[NDArray[np.intp]],
+    pose_of: NDArray[np.intp],
+    cog_proj: FloatArray,
+) -> _ChildParts:
+    """``_combine_children_parts`` with numpy, one flipper at a time: the reference the
+    tests compare with."""
+    left, right, belly = base
+    clear = np.minimum(np.minimum(left.clearance, right.clearance), belly.clearance)[pose_of]
+    sup_l = left.touch[pose_of].copy()
+    sup_r = right.touch[pose_of].copy()
+    sf = np.maximum(np.maximum(left.support, right.support), belly.support)[pose_of]
+    ffail = np.zeros(pose_of.shape[0], np.int16)
+    for j, (part, inv) in enumerate(zip(flippers, invs, strict=True)):
+        clear = np.minimum(clear, part.clearance[inv])
+        ffail = np.where(ffail == 0, part.fail[inv], ffail).astype(np.int16)
+        if j in (0, 2):
+            sup_l |= part.touch[inv]
+        else:
+            sup_r |= part.touch[inv]
+        sf = np.maximum(sf, part.support[inv])
+    margin = (sf - cog_proj).min(axis=1)
+    return clear, ffail, sup_l, sup_r, margin
 
 
 def _dedup(values: FloatArray, quantum: float) -> FloatArray:
@@ -863,9 +1004,10 @@ def _unique_rows(key: FloatArray) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     return order[new], inv
 
 
-def _flipper_keys(
-    children: FloatArray, pose_of: NDArray[np.intp]
-) -> tuple[list[FloatArray], list[NDArray[np.intp]]]:
+_FlipperKeys = tuple[list[FloatArray], list[NDArray[np.intp]]]
+
+
+def _flipper_keys(children: FloatArray, pose_of: NDArray[np.intp]) -> _FlipperKeys:
     """Per flipper (alpha_l, alpha_r, beta_l, beta_r) of children (C, NQ) of poses
     ``pose_of`` (C,): its distinct (pose, angle rounded to 1e-9) rows (U_j, 2) in
     ``_unique_rows``' order and each child's row (C,). All four found in one dedup, the
@@ -885,6 +1027,75 @@ def _flipper_keys(
     rows = [uk[bounds[j] : bounds[j + 1], 1:] for j in range(4)]
     invs = [inv[j * c : (j + 1) * c] - bounds[j] for j in range(4)]
     return rows, invs
+
+
+def _option_flipper_ids(
+    opt: FloatArray, pose: NDArray[np.intp]
+) -> tuple[list[FloatArray], NDArray[np.intp]]:
+    """The flippers' distinct (pose, angle rounded to 1e-9) rows of the variants
+    (``_flipper_variants``) of the options ``opt`` (C0, 4, V) of C0 (parent, pose) pairs of
+    poses ``pose`` (C0,): per flipper, its rows (U_j, 2) in ``_unique_rows``' order, found
+    from the C0 V options instead of the V V C0 variants; and each variant row's row of each
+    flipper (V V C0, 4). Children that are variants, with every variant a child or identical
+    to one, have these rows as their ``_flipper_keys``."""
+    c0, _, nv = opt.shape
+    options = np.zeros((c0 * nv, NQ))
+    options[:, list(FLIPPERS)] = opt.transpose(0, 2, 1).reshape(-1, 4)  # row pair V + v
+    rows, inv_opt = _flipper_keys(options, np.repeat(pose, nv))
+    slot = np.arange(nv * nv * c0)
+    pair, variant = slot % c0, slot // c0
+    front, rear = pair * nv + variant // nv, pair * nv + variant % nv
+    ids = np.column_stack([inv_opt[j][front if j < 2 else rear] for j in range(4)])
+    return rows, ids
+
+
+def _tiled_stable_order(values: FloatArray, n_tiles: int) -> NDArray[np.intp]:
+    """``np.argsort(np.tile(values, n_tiles), kind="stable")`` (``values`` (C,)), from the
+    stable order of the C values alone (``_tiled_stable_order_numpy``: the reference) in a
+    compiled loop (``shared.planner_kernels.tiled_order_kernel``); NaNs, sorted last, tie."""
+    from shared.planner_kernels import tiled_order_kernel
+
+    pair_order = np.argsort(values, kind="stable")
+    v = values[pair_order]
+    tie = (v[1:] == v[:-1]) | (np.isnan(v[1:]) & np.isnan(v[:-1]))
+    starts = np.flatnonzero(np.r_[True, ~tie, True])
+    out = np.empty(n_tiles * values.shape[0], np.intp)
+    tiled_order_kernel(pair_order.astype(np.intp), starts.astype(np.intp), int(n_tiles), out)
+    return out
+
+
+def _tiled_stable_order_numpy(values: FloatArray, n_tiles: int) -> NDArray[np.intp]:
+    """``_tiled_stable_order`` by numpy's stable argsort: the reference the tests compare
+    with."""
+    return np.asarray(np.argsort(np.tile(values, n_tiles), kind="stable"), np.intp)
+
+
+def _first_of_each(
+    order: NDArray[np.intp], ids: NDArray[np.intp], sizes: list[int]
+) -> NDArray[np.intp]:
+    """The first of each group of identical variants in ``order`` (V V C0,), in their order
+    of position there: variants are identical when their four flippers' rows ``ids``
+    (V V C0, 4; flipper j's < ``sizes[j]``) are, that is, the same pose and the same rounded
+    angles. What ``_unique_rows`` of (pose, rounded angles) gives (``_first_of_each_rows``,
+    the reference), from one integer per variant."""
+    if float(np.prod(np.asarray(sizes, np.float64))) >= 2.0**62:  # one integer would overflow
+        first, _ = _unique_rows(ids[order].astype(np.float64))
+        return order[np.sort(first)]
+    code = np.zeros(ids.shape[0], np.int64)
+    for j in range(4):
+        code = code * sizes[j] + ids[:, j]
+    _, first = np.unique(code[order], return_index=True)
+    return order[np.sort(first)]
+
+
+def _first_of_each_rows(
+    order: NDArray[np.intp], pose: NDArray[np.intp], ang: FloatArray
+) -> NDArray[np.intp]:
+    """``_first_of_each`` from the variants' poses (V V C0,) and flipper angles (V V C0, 4)
+    by ``_unique_rows``: the reference the tests compare with."""
+    key = np.column_stack([pose[order], np.round(ang[order], 9)])
+    first, _ = _unique_rows(key)
+    return order[np.sort(first)]
 
 
 def _flipper_keys_apart(
@@ -907,13 +1118,18 @@ def _flipper_variants(
     children: options ``opt`` (C, 4, V) of the flippers alpha_l, alpha_r, beta_l, beta_r and
     whether each is allowed ``opt_ok`` (C, 4, V). Returns the flipper angles (V * V * C, 4)
     and whether all four are allowed (V * V * C,), variant-major: variant (vf, vr) = vf V + vr
-    holds rows [(vf V + vr) C, (vf V + vr + 1) C)."""
-    nv = opt.shape[2]
-    vf = np.repeat(np.arange(nv), nv)
-    vr = np.tile(np.arange(nv), nv)
-    ang = np.concatenate([opt[:, :2, vf], opt[:, 2:, vr]], axis=1)  # (C, 4, V * V)
-    ok = np.concatenate([opt_ok[:, :2, vf], opt_ok[:, 2:, vr]], axis=1).all(axis=1)
-    return ang.transpose(2, 0, 1).reshape(-1, 4), ok.T.reshape(-1)
+    holds rows [(vf V + vr) C, (vf V + vr + 1) C). A compiled copy
+    (``shared.planner_kernels.flipper_variants_kernel``); ``_flipper_variants_loop`` is the
+    reference."""
+    from shared.planner_kernels import flipper_variants_kernel
+
+    c, _, nv = opt.shape
+    ang = np.empty((nv * nv * c, 4))
+    ok = np.empty(nv * nv * c, bool)
+    flipper_variants_kernel(
+        np.ascontiguousarray(opt, np.float64), np.ascontiguousarray(opt_ok, np.bool_), ang, ok
+    )
+    return ang, ok
 
 
 def _flipper_variants_loop(

@@ -392,3 +392,155 @@ def test_sweep_ok_equals_sweep() -> None:
     ok, _ = planner.checker.sweep(qa, qb)
     assert np.array_equal(planner.checker.sweep_ok(qa, qb), ok)
     assert ok.any() and not ok.all()
+
+
+def test_exact_margins_from_pose_parts_equal_exact_margins() -> None:
+    """The children's exact stability margins from their poses' base parts (evaluated once
+    per pose) and their own flippers equal ``exact_margins`` of the children, bit for bit:
+    random poses over a step, several children per pose with random flipper angles."""
+    from shared.checks import exact_margins
+    from shared.kinematics import FLIPPERS, skeleton
+    from shared.planner import _PoseParts
+
+    robot = _robot()
+    emap = load_map("step:angle=20", (0.0, 0.0), (1.5, 0.0))
+    planner = Planner(inflate_map(emap, robot.geometry.wheel_radius), robot, PlannerConfig())
+    rng = np.random.default_rng(14)
+    m, c = 40, 300
+    poses = np.full((m, 10), np.nan)
+    poses[:, 0] = rng.uniform(0.0, 1.3, m)
+    poses[:, 1] = rng.uniform(-0.05, 0.05, m)
+    poses[:, 2] = rng.uniform(0.0, 0.15, m)
+    poses[:, 3] = rng.uniform(-0.2, 0.2, m)
+    poses[:, 4] = rng.uniform(-0.5, 0.5, m)
+    poses[:, 5] = np.where(rng.random(m) < 0.5, 0.0, rng.uniform(-0.3, 0.3, m))
+    sk = skeleton(poses, robot)
+    base = planner.checker.base_parts(sk)
+    pose_of = rng.integers(0, m, c)
+    children = poses[pose_of]
+    children[:, list(FLIPPERS)] = rng.uniform(-1.5, 1.0, (c, 4))
+    idx = rng.permutation(c)[: c // 2]
+    got = planner._exact_margins(children[idx], _PoseParts(sk, base, pose_of), idx)
+    want = exact_margins(planner.checker, children[idx])
+    assert np.array_equal(got, want)
+    assert (want > 0).any() and (want < 0).any() and np.isinf(want).any()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_combine_children_parts_equals_numpy(seed: int) -> None:
+    """The children's parts combined in one compiled loop equal the numpy form, bit for
+    bit: random base and flipper parts with -inf supports (nothing touching), NaN, inf,
+    -0.0 beside 0.0, and failures in every flipper."""
+    from shared.planner import _combine_children_parts, _combine_children_parts_numpy
+
+    rng = np.random.default_rng(60 + seed)
+    p, c, k = 9, 200, 36
+
+    def part(u: int) -> PartEval:
+        sup = np.round(rng.normal(0.1, 0.05, (u, k)), 2)
+        sup[rng.random((u, k)) < 0.2] = -np.inf
+        sup[rng.random((u, k)) < 0.05] = -0.0
+        clear = np.round(rng.normal(0.0, 0.01, u), 3)
+        clear[rng.random(u) < 0.1] = np.inf
+        if seed == 3:
+            sup[rng.random((u, k)) < 0.001] = np.nan
+            clear[rng.random(u) < 0.05] = np.nan
+        fail = np.where(rng.random(u) < 0.3, rng.integers(1, 14, u), 0).astype(np.int16)
+        touch = rng.random(u) < 0.5
+        return PartEval(clear, fail, touch, sup, np.zeros((u, 2, 2)), np.zeros((u, 2), bool))
+
+    base = (part(p), part(p), part(p))
+    sizes = rng.integers(1, 40, 4)
+    flippers = [part(int(u)) for u in sizes]
+    invs = [rng.integers(0, u, c) for u in sizes]
+    pose_of = rng.integers(0, p, c)
+    cog = np.round(rng.normal(0.0, 0.03, (c, k)) + rng.normal(0.0, 0.1, (c, 1)), 2)
+    got = _combine_children_parts(base, flippers, invs, pose_of, cog)
+    want = _combine_children_parts_numpy(base, flippers, invs, pose_of, cog)
+    for g, w in zip(got, want, strict=True):
+        assert g.dtype == w.dtype and g.shape == w.shape
+        assert np.array_equal(g, w, equal_nan=g.dtype.kind == "f")
+    margin = want[4]
+    assert (margin > 0).any() and (margin < 0).any() and (want[1] != 0).any()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_option_flipper_ids_give_the_childrens_keys(seed: int) -> None:
+    """The children's flipper keys found from their flipper options equal ``_flipper_keys``
+    of the children themselves, bit for bit: options with repeated values (also across
+    pairs of one pose) and angles equal up to the rounding, the identical children deduped
+    as the planner dedups them (the first of each kept, in a random order)."""
+    from shared.kinematics import FLIPPERS
+    from shared.planner import (
+        _flipper_keys,
+        _flipper_variants,
+        _option_flipper_ids,
+        _unique_rows,
+    )
+
+    rng = np.random.default_rng(30 + seed)
+    for c0, m, nv in ((1, 1, 1), (12, 3, 6), (80, 9, 6)):
+        opt = rng.integers(-3, 4, (c0, 4, nv)) * 0.1
+        opt[rng.random(opt.shape) < 0.2] += 1e-12  # the same angle after rounding
+        pose = rng.integers(0, m, c0)
+        ang, _ = _flipper_variants(opt, np.ones(opt.shape, bool))
+        pose_of = np.tile(pose, nv * nv)
+        order = rng.permutation(ang.shape[0])
+        first, _ = _unique_rows(np.column_stack([pose_of[order], np.round(ang[order], 9)]))
+        slot = order[np.sort(first)]
+        children = np.zeros((slot.size, 10))
+        children[:, list(FLIPPERS)] = ang[slot]
+        rows, ids = _option_flipper_ids(opt, pose)
+        invs = [ids[slot, j] for j in range(4)]
+        want_rows, want_invs = _flipper_keys(children, pose_of[slot])
+        for j in range(4):
+            assert np.array_equal(rows[j], want_rows[j])
+            assert np.array_equal(invs[j], want_invs[j])
+        assert c0 == 1 or slot.size < ang.shape[0]  # identical children were dropped
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_first_of_each_equals_unique_rows(seed: int) -> None:
+    """The first of each group of identical flipper variants, found from one integer per
+    variant (and, past the integers' range, from the rows of flipper row indices), is what
+    ``_unique_rows`` of (pose, rounded angles) gives: options repeated across pairs of one
+    pose and equal up to the rounding, variants in an order with ties."""
+    from shared.planner import (
+        _first_of_each,
+        _first_of_each_rows,
+        _flipper_variants,
+        _option_flipper_ids,
+    )
+
+    rng = np.random.default_rng(150 + seed)
+    for c0, m, nv in ((1, 1, 1), (12, 3, 6), (90, 7, 6)):
+        opt = rng.integers(-3, 4, (c0, 4, nv)) * 0.1
+        opt[rng.random(opt.shape) < 0.2] += 1e-12  # the same angle after rounding
+        opt[rng.random(opt.shape) < 0.05] = -0.0
+        pose = rng.integers(0, m, c0)
+        ang, _ = _flipper_variants(opt, np.ones(opt.shape, bool))
+        pose_of = np.tile(pose, nv * nv)
+        order = np.argsort(rng.integers(0, 5, ang.shape[0]), kind="stable")
+        rows, ids = _option_flipper_ids(opt, pose)
+        want = _first_of_each_rows(order, pose_of, ang)
+        sizes = [r.shape[0] for r in rows]
+        assert np.array_equal(_first_of_each(order, ids, sizes), want)
+        assert np.array_equal(_first_of_each(order, ids, [2**16] * 4), want)  # no integer
+        assert c0 == 1 or want.size < ang.shape[0]  # identical variants were dropped
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_tiled_stable_order_equals_argsort(seed: int) -> None:
+    """The children's order by their parents' accumulated cost, from the parents' order
+    alone, is numpy's stable argsort of the tiled costs: many ties, -0.0 beside 0.0, one
+    value and one tile, and NaN."""
+    from shared.planner import _tiled_stable_order, _tiled_stable_order_numpy
+
+    rng = np.random.default_rng(170 + seed)
+    for c, tiles in ((1, 1), (1, 36), (40, 1), (150, 36)):
+        values = rng.integers(0, 6, c) * 0.25
+        values[rng.random(c) < 0.1] = -0.0
+        if seed == 3:
+            values[rng.random(c) < 0.1] = np.nan
+        got = _tiled_stable_order(values, tiles)
+        assert np.array_equal(got, _tiled_stable_order_numpy(values, tiles))
