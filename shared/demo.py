@@ -22,8 +22,11 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from shared.host_stalls import HostStallWatch, Stall, stalls_overlapping
 from shared.keys import Keys
@@ -110,11 +113,22 @@ class RunRecorder:
         for s in self._subs:
             s.undeclare()
 
-    def run_log(self) -> Any:
-        """The recorded streams as a ``shared.run_report.RunLog`` (bad messages skipped)."""
+    def run_log(self, time_map: Callable[[np.ndarray], np.ndarray] | None = None) -> Any:
+        """The recorded streams as a ``shared.run_report.RunLog`` (bad messages skipped).
+        ``time_map``: receive times (monotonic s, array) to the log's clock (e.g. the
+        simulated world's, ``shared.stack_run``); None: the monotonic clock."""
         with self._lock:
             raw = {k: list(v) for k, v in self.raw.items()}
-        return run_log_from_samples(raw, self.t0)
+        if time_map is None:
+            return run_log_from_samples(raw, self.t0)
+        mapped = {
+            name: list(
+                zip(time_map(np.array([t for t, _ in items])), [d for _, d in items], strict=True)
+            )
+            for name, items in raw.items()
+            if items
+        }
+        return run_log_from_samples(mapped, float(time_map(np.array([self.t0]))[0]))
 
 
 def run_demo(

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from shared.demo import RunRecorder, ServiceLog, free_port, local_env
+from shared.operator_cli import StatusWatcher
 
 log = logging.getLogger("flipper.stack_run")
 
@@ -34,7 +35,7 @@ OUTCOME_DONE = "done"
 OUTCOME_STOPPED = "stopped"
 OUTCOME_STALLED = "stalled"
 OUTCOME_TIMEOUT = "timeout"
-STATUS_POLL = 0.05  # s of wall time between looks at the follower's status
+STATUS_POLL = 0.05  # s of wall time the watch waits for a new follower status
 TAIL = 0.5  # s of simulated time recorded after the run ends (the last states)
 
 
@@ -94,23 +95,6 @@ class _Ticks:
         self._sub.undeclare()
 
 
-def _sim_time_log(recorder: RunRecorder, ticks: _Ticks) -> Any:
-    """The recorder's run log with every time mapped to simulated time."""
-    from shared.recording import run_log_from_samples
-
-    with recorder._lock:
-        raw = {k: list(v) for k, v in recorder.raw.items()}
-    mapped = {}
-    for name, items in raw.items():
-        if not items:
-            mapped[name] = items
-            continue
-        t_sim = ticks.to_sim(np.array([t for t, _ in items]))
-        mapped[name] = [(float(ts), d) for ts, (_, d) in zip(t_sim, items, strict=True)]
-    t0 = float(ticks.to_sim(np.array([recorder.t0]))[0])
-    return run_log_from_samples(mapped, t0)
-
-
 def run_plan_on_stack(
     doc: dict[str, Any],
     *,
@@ -130,10 +114,9 @@ def run_plan_on_stack(
     ``speed``. The services' logs go to ``logs``. RuntimeError when the stack does not come
     up or refuses the plan."""
     from shared.client import client_session, execute, stop
-    from shared.codec import decode
     from shared.keys import Keys
     from shared.launcher import Launcher, load_spec
-    from shared.messages import ErrorReply, ExecuteRequest, FollowerStatus
+    from shared.messages import ErrorReply, ExecuteRequest
 
     port = free_port()
     env = local_env(
@@ -154,18 +137,7 @@ def run_plan_on_stack(
         with client_session(cfg) as session:
             ticks = _Ticks(session, keys.sim_clock)
             recorder = RunRecorder(session, keys)
-            statuses: list[FollowerStatus] = []
-            status_lock = threading.Lock()
-
-            def on_status(sample: Any) -> None:
-                try:
-                    s = decode(sample.payload.to_bytes(), FollowerStatus)
-                except Exception:  # noqa: BLE001 - a bad status is skipped, as the recorder does
-                    return
-                with status_lock:
-                    statuses.append(s)
-
-            status_sub = session.declare_subscriber(keys.follower_status, on_status)
+            status = StatusWatcher(session, keys)
             try:
                 ex = execute(session, keys, ExecuteRequest(plan=doc), timeout=60.0)
                 if isinstance(ex, ErrorReply):
@@ -179,7 +151,7 @@ def run_plan_on_stack(
                     session,
                     keys,
                     ex.run_id,
-                    (statuses, status_lock),
+                    status,
                     ticks,
                     t_sim0,
                     max_time,
@@ -190,9 +162,9 @@ def run_plan_on_stack(
                 while ticks.now() < t_end + TAIL and launcher.dead() == []:
                     time.sleep(STATUS_POLL)
                 wall = time.monotonic() - t_wall0
-                run_log = _sim_time_log(recorder, ticks)
+                run_log = recorder.run_log(time_map=ticks.to_sim)
             finally:
-                status_sub.undeclare()
+                status.close()
                 recorder.close()
                 ticks.close()
             dead = tuple(f"{n} (exit {c})" for n, c in launcher.dead())
@@ -203,28 +175,22 @@ def _watch(
     session: Any,
     keys: Any,
     run_id: str,
-    received: tuple[list[Any], threading.Lock],
+    status: StatusWatcher,
     ticks: _Ticks,
     t_sim0: float,
     max_time: float,
     stall: tuple[float, float],
     stop: Any,
 ) -> tuple[str, str | None]:
-    """Watch run ``run_id`` in the ``received`` statuses (list, its lock) to its end
-    (``(outcome, reason)``); stops it on a stall (``stall``: no gain in progress of the
-    fraction ``stall[1]`` for ``stall[0]`` s of simulated time) or at ``max_time`` s."""
-    statuses, lock = received
+    """Watch run ``run_id`` on ``follower/status`` to its end (``(outcome, reason)``); stops
+    it on a stall (``stall``: no gain in progress of the fraction ``stall[1]`` for
+    ``stall[0]`` s of simulated time) or at ``max_time`` s."""
     stall_time, stall_progress = stall
     best_s, best_t = -np.inf, t_sim0
-    seen = 0
     while True:
-        time.sleep(STATUS_POLL)
+        s = status.next(STATUS_POLL)
         now = ticks.now()
-        with lock:
-            fresh, seen = statuses[seen:], len(statuses)
-        for s in fresh:
-            if s.run_id != run_id:
-                continue
+        if s is not None and s.run_id == run_id:
             if s.state in ("done", "stopped"):
                 return (OUTCOME_DONE, None) if s.state == "done" else (OUTCOME_STOPPED, s.reason)
             if s.state == "following" and s.progress > best_s + stall_progress:
@@ -237,10 +203,6 @@ def _watch(
             return OUTCOME_STALLED, (
                 f"no progress along the path for {stall_time:g} s of simulated time"
             )
-
-
-def _path_length(status: Any) -> float:
-    return 1.0
 
 
 def as_run_result(run: StackRun, robot: Any) -> Any:

@@ -206,6 +206,14 @@ def test_the_pacer_ticks_on_its_period_and_does_not_make_up_for_late_ticks() -> 
     for _ in range(10):
         pacer.next(stop)
     assert time.monotonic() - t2 < 0.2 and pacer.k == 17
+    time.sleep(0.05)  # waited elsewhere (the lockstep's answer): due now, not late
+    pacer.due_by_now()
+    late = pacer.next(stop)
+    assert late is not None and late < 0.005  # not the 50 ms it waited
+    pacer.set_period(0.2)
+    pacer.due_by_now()  # the next tick still a period away: it stays so
+    t3 = time.monotonic()
+    assert pacer.next(stop) == 0.0 and time.monotonic() - t3 >= 0.15
     stop.set()
     pacer.set_period(10.0)
     assert pacer.next(stop) is None

@@ -261,6 +261,11 @@ class Pacer:
         """Tick k is now: the next is one period away."""
         self._t0 = time.monotonic() - self.k * self.period
 
+    def due_by_now(self) -> None:
+        """The next tick is due now at the latest (time spent waiting elsewhere counts as
+        its period, and is not counted late)."""
+        self._t0 = max(self._t0, time.monotonic() - (self.k + 1) * self.period)
+
     def set_period(self, period: float) -> None:
         """A new period from now on (the count goes on)."""
         if period != self.period:
@@ -375,7 +380,7 @@ def _run_on_sim_time(
                     last_frame,
                     1e3 * tc.lockstep_timeout,
                 )
-            pacer.rebase()  # the pace counts from the answer
+            pacer.due_by_now()  # the answer's wait counts as the step's period
         late = pacer.next(ctx.stop)
         if late is None:
             return

@@ -27,7 +27,7 @@ from shared.clock import MONOTONIC
 from shared.codec import MessageError, decode
 from shared.messages import SimJointsCommand
 from shared.robot import RobotModel
-from shared.service import LatestValue, Received, log_limited
+from shared.service import LatestValue, log_limited
 
 log = logging.getLogger("flipper.sim")
 
@@ -64,7 +64,9 @@ class ZenohMotors:
         self._cmd: SimJointsCommand | None = None
         self._t = -math.inf
 
-    def _take(self, item: Received | None) -> None:
+    def _take(self) -> None:
+        """Decode the latest command when it is new."""
+        item = self._commands.latest()
         if item is not None and item.count != self._seen:
             self._seen = item.count
             try:
@@ -75,7 +77,7 @@ class ZenohMotors:
 
     def answered(self) -> float | None:
         """The ``pose_source_stamp`` of the latest command (None: it says none)."""
-        self._take(self._commands.latest())
+        self._take()
         return None if self._cmd is None else self._cmd.pose_source_stamp
 
     def wait_answer(self, stamp: float, timeout: float) -> bool:
@@ -92,7 +94,7 @@ class ZenohMotors:
             self._commands.wait_newer(self._seen, left, clock=MONOTONIC)
 
     def command(self, now: float) -> MotorCommand:
-        self._take(self._commands.latest())
+        self._take()
         c = self._cmd
         if c is None:
             return MotorCommand(0.0, 0.0, None)
