@@ -105,6 +105,7 @@ def main() -> int:
         poses = Collector(st.session, k.tracker_pose)
         commands = Collector(st.session, k.servo_command)
         joints = Collector(st.session, k.sim_joints_command)
+        mocaps = Collector(st.session, k.sim_mocap)
         run_id = _execute(st, status, args.length)
         t_follow = time.monotonic()
 
@@ -120,6 +121,11 @@ def main() -> int:
         cmds = [(t, c) for t, c in cmds if t_follow <= t <= t_end]
         ct = np.array([t for t, _ in cmds])
         period_ms = 1e3 * np.diff(ct)
+        # where the period's tail enters: the world's frames, the bridge's poses
+        stages = {
+            name: 1e3 * np.diff([t for t, _ in col.snapshot() if t_follow <= t <= t_end])
+            for name, col in (("sim/mocap", mocaps), ("tracker/pose", poses))
+        }
         lat = np.array(
             [
                 1e3 * (t - pose_t[c.pose_source_stamp])
@@ -127,6 +133,8 @@ def main() -> int:
                 if c.pose_source_stamp in pose_t
             ]
         )
+        mocap_t = {decode(d, Pose).source_stamp: t for t, d in mocaps.snapshot()}
+        bridge = np.array([1e3 * (t - mocap_t[s]) for s, t in pose_t.items() if s in mocap_t])
         # plan query overhead
         overhead = []
         for _ in range(args.queries):
@@ -153,7 +161,7 @@ def main() -> int:
         wait_for(lambda: st.child("tracker_bridge").poll() is not None, 5, "bridge gone")
         t_last = poses.snapshot()[-1][0]
         stale_ms = 1e3 * _first_zero_after(joints, t_last)
-        for c in (status, poses, commands, joints):
+        for c in (status, poses, commands, joints, mocaps):
             c.close()
 
     print(
@@ -165,6 +173,15 @@ def main() -> int:
         f"command period      p50 {pct(period_ms, 50):6.2f} ms  p99 {pct(period_ms, 99):6.2f} ms"
         f"  max {period_ms.max():6.2f} ms   target: p99 within 1 ms of 10 ms "
         f"-> {'met' if abs(pct(period_ms, 99) - 10) <= 1 else 'MISSED'}"
+    )
+    for name, per in stages.items():
+        print(
+            f"  {name + ' period':<20}p50 {pct(per, 50):6.2f} ms  p99 {pct(per, 99):6.2f} ms"
+            f"  max {per.max():6.2f} ms"
+        )
+    print(
+        f"mocap-to-pose       p50 {pct(bridge, 50):6.2f} ms  p99 {pct(bridge, 99):6.2f} ms"
+        f"  max {bridge.max():6.2f} ms   (the tracker bridge's hop)"
     )
     print(
         f"pose-to-command     p50 {pct(lat, 50):6.2f} ms  p99 {pct(lat, 99):6.2f} ms"
