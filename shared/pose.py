@@ -8,9 +8,14 @@ lifts the left side.
 - :func:`euler_from_matrix`: (..., 3, 3) -> yaw, pitch, roll, each (...).
 - :func:`rigid_body_pose`: robot origin O and angles -> the tracked rigid body's pose.
 - :func:`base_from_rigid_body`: the inverse: a tracked pose -> O (S_middle,2) and angles.
+- :func:`base_from_rigid_body_scalar`: the same for one pose in plain floats (the follower's
+  per-pose path, where numpy's per-call cost dominates).
 """
 
 from __future__ import annotations
+
+import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -23,6 +28,7 @@ FloatArray = NDArray[np.float64]
 __all__ = [
     "PoseError",
     "base_from_rigid_body",
+    "base_from_rigid_body_scalar",
     "euler_from_matrix",
     "matrix_from_quaternion",
     "quaternion_from_matrix",
@@ -172,4 +178,51 @@ def base_from_rigid_body(
     offset = np.asarray(robot.rigid_body_offset, dtype=np.float64)
     origin = p - rot @ offset
     yaw, pitch, roll = euler_from_matrix(rot)
+    return origin, yaw, pitch, roll
+
+
+def base_from_rigid_body_scalar(
+    position: Sequence[float],
+    quaternion: Sequence[float],
+    offset: Sequence[float],
+    *,
+    tolerance: float = 1e-3,
+) -> tuple[tuple[float, float, float], float, float, float]:
+    """:func:`base_from_rigid_body` of one pose in plain floats: O (S_middle,2) and (yaw,
+    pitch, roll) of the rigid body at ``position`` (3,) with ``quaternion`` (4,) (x, y, z, w),
+    ``offset`` (3,) the rigid body's offset in B (the robot file's ``rigid_body_offset``).
+
+    The same formulas as the vectorised form without numpy: a pose arrives every 10 ms, and
+    there a few scalar operations cost far less than numpy's per-call overhead (measured by
+    ``benchmarks/bench_wakeup.py``). Raises :class:`PoseError` as the vectorised form does.
+    """
+    if len(position) != 3 or not all(math.isfinite(v) for v in position):
+        raise PoseError(f"position must be 3 finite numbers, got {tuple(position)}")
+    if len(quaternion) != 4:
+        raise PoseError(f"a quaternion has 4 entries (x, y, z, w), got {len(quaternion)}")
+    if not all(math.isfinite(v) for v in quaternion):
+        raise PoseError("quaternion is not finite")
+    x, y, z, w = (float(v) for v in quaternion)
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if abs(n - 1.0) > tolerance:
+        raise PoseError(f"quaternion norm {n:.6f} is not 1")
+    x, y, z, w = x / n, y / n, z / n, w / n
+    r00 = 1 - 2 * (y * y + z * z)
+    r01 = 2 * (x * y - z * w)
+    r02 = 2 * (x * z + y * w)
+    r10 = 2 * (x * y + z * w)
+    r11 = 1 - 2 * (x * x + z * z)
+    r12 = 2 * (y * z - x * w)
+    r20 = 2 * (x * z - y * w)
+    r21 = 2 * (y * z + x * w)
+    r22 = 1 - 2 * (x * x + y * y)
+    ox, oy, oz = (float(v) for v in offset)
+    origin = (
+        float(position[0]) - (r00 * ox + r01 * oy + r02 * oz),
+        float(position[1]) - (r10 * ox + r11 * oy + r12 * oz),
+        float(position[2]) - (r20 * ox + r21 * oy + r22 * oz),
+    )
+    pitch = math.asin(min(max(-r20, -1.0), 1.0))
+    yaw = math.atan2(r10, r00)
+    roll = math.atan2(r21, r22)
     return origin, yaw, pitch, roll

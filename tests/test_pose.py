@@ -9,6 +9,7 @@ from shared.kinematics import rotation
 from shared.pose import (
     PoseError,
     base_from_rigid_body,
+    base_from_rigid_body_scalar,
     euler_from_matrix,
     matrix_from_quaternion,
     quaternion_from_euler,
@@ -69,3 +70,45 @@ def test_rigid_body_round_trip() -> None:
 def test_bad_quaternions_raise(quat: list[float]) -> None:
     with pytest.raises(PoseError):
         matrix_from_quaternion(quat)
+
+
+def test_scalar_base_from_rigid_body_equals_the_vectorised_one() -> None:
+    rng = np.random.default_rng(3)
+    robot = RobotModel()
+    offset = (0.1, -0.02, 0.05)  # off-axis, so every row of the rotation counts
+    y, p, r = _angles(rng, 300)
+    o = rng.normal(size=(300, 3))
+    rot = rotation(y, p, r)
+    pos = o + rot @ np.asarray(offset)
+    quat = quaternion_from_matrix(rot) * rng.uniform(0.9995, 1.0005, (300, 1))  # not unit
+    for i in range(300):
+        o_s, y_s, p_s, r_s = base_from_rigid_body_scalar(pos[i].tolist(), quat[i].tolist(), offset)
+        rot_v = matrix_from_quaternion(quat[i])
+        y_v, p_v, r_v = euler_from_matrix(rot_v)
+        assert np.allclose(o_s, pos[i] - rot_v @ np.asarray(offset), rtol=0, atol=1e-12)
+        assert (y_s, p_s, r_s) == pytest.approx((float(y_v), float(p_v), float(r_v)), abs=1e-12)
+    o_d, *_ = base_from_rigid_body_scalar(
+        pos[0].tolist(), quat[0].tolist(), robot.rigid_body_offset
+    )
+    assert np.allclose(o_d, base_from_rigid_body(pos[0], quat[0], robot)[0], atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("position", "quat"),
+    [
+        ([0, 0, 0], [0, 0, 0, 0]),
+        ([0, 0, 0], [0, 0, 0, 2]),
+        ([0, 0, 0], [np.nan, 0, 0, 1]),
+        ([0, 0, 0], [0, 0, 1]),
+        ([np.inf, 0, 0], [0, 0, 0, 1]),
+        ([0, 0], [0, 0, 0, 1]),
+    ],
+    ids=str,
+)
+def test_scalar_base_from_rigid_body_refuses_what_the_vectorised_one_refuses(
+    position: list[float], quat: list[float]
+) -> None:
+    with pytest.raises(PoseError):
+        base_from_rigid_body_scalar(position, quat, (0.1, 0.0, 0.0))
+    with pytest.raises(PoseError):
+        base_from_rigid_body(position, quat, RobotModel())

@@ -48,7 +48,7 @@ from numpy.typing import ArrayLike, NDArray
 from shared.deployment import FollowerConfig
 from shared.kinematics import FLIPPER_NAMES, FLIPPERS, NQ, OX, OY, YAW, rotation
 from shared.plan_io import dicts_to_configurations
-from shared.pose import PoseError, base_from_rigid_body, wrap_angle
+from shared.pose import PoseError, base_from_rigid_body_scalar, wrap_angle
 from shared.robot import RobotModel, robot_from_dict
 
 FloatArray = NDArray[np.float64]
@@ -278,13 +278,21 @@ def pose_sample(
     if not valid:
         return _invalid_pose(t)
     try:
-        o, yaw, pitch, roll = base_from_rigid_body(position, quaternion, robot)
-    except (PoseError, ValueError):
+        o, yaw, pitch, roll = base_from_rigid_body_scalar(
+            _floats(position), _floats(quaternion), robot.rigid_body_offset
+        )
+    except (PoseError, ValueError, TypeError):
         return _invalid_pose(t)
-    o = np.asarray(o, dtype=np.float64).reshape(3)
-    return PoseSample(
-        t=float(t), origin=o, yaw=float(yaw), pitch=float(pitch), roll=float(roll), valid=True
-    )
+    return PoseSample(t=float(t), origin=np.array(o), yaw=yaw, pitch=pitch, roll=roll, valid=True)
+
+
+def _floats(v: ArrayLike) -> list[float]:
+    """A flat list of the floats of ``v`` (a sequence of numbers, or an array of any shape)."""
+    if isinstance(v, np.ndarray):
+        return [float(x) for x in v.ravel()]
+    if isinstance(v, (list, tuple)):
+        return [float(x) for x in v]
+    return [float(x) for x in np.asarray(v, dtype=np.float64).ravel()]
 
 
 @dataclass(frozen=True)
