@@ -87,6 +87,11 @@ _SPARSE_DROP_FRACTION = 0.05
 # validation
 
 
+# cells: the largest radius the hemisphere may span (its element then has ~12.6 M offsets;
+# the authors' 3 mm maps need 14)
+MAX_RADIUS_CELLS = 2000
+
+
 def _check_resolution_radius(resolution: float, radius: float) -> tuple[float, float]:
     try:
         res = float(resolution)
@@ -99,6 +104,13 @@ def _check_resolution_radius(resolution: float, radius: float) -> tuple[float, f
         raise ValueError(f"resolution must be a finite number > 0 (m/cell), got {resolution!r}")
     if not np.isfinite(rad) or rad < 0.0:
         raise ValueError(f"radius must be a finite number >= 0 (m), got {radius!r}")
+    if not np.isfinite(res * res):
+        raise ValueError(f"resolution {res:g} m/cell is too large to compute with")
+    if rad / res > MAX_RADIUS_CELLS:
+        raise ValueError(
+            f"the radius {rad:g} m is {rad / res:.3g} cells at the resolution {res:g} m/cell;"
+            f" at most {MAX_RADIUS_CELLS} cells are supported (a coarser map is needed)"
+        )
     return res, rad
 
 

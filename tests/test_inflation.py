@@ -419,6 +419,13 @@ def test_bad_method_and_element_inputs() -> None:
         structuring_element(0.0, 0.035)
     with pytest.raises(ValueError, match="radius"):
         structuring_element(0.01, -1.0)
+    # absurd resolutions: a clear refusal, not an overflow's warning or a giant element
+    with pytest.raises(ValueError, match="too large"):
+        structuring_element(1e200, 0.035)
+    with pytest.raises(ValueError, match="at most 2000 cells"):
+        structuring_element(1e-200, 0.035)
+    with pytest.raises(ValueError, match="at most 2000 cells"):
+        structuring_element(0.035 / 2001, 0.035)
 
 
 def test_update_inflated_rejects_bad_input() -> None:
