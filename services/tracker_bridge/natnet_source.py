@@ -370,13 +370,8 @@ class NatNetClient:
 
     def wait_server_info(self, timeout: float) -> ServerInfo | None:
         """NAT_SERVERINFO, once received (within ``timeout`` s), else None."""
-        deadline = time.monotonic() + timeout
         with self._cond:
-            while self._info is None:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return None
-                self._cond.wait(left)
+            self._cond.wait_for(lambda: self._info is not None, timeout)
             return self._info
 
     def latest(self) -> ReceivedFrame | None:
@@ -386,25 +381,18 @@ class NatNetClient:
 
     def get(self, timeout: float) -> ReceivedFrame | None:
         """The oldest queued frame, waiting up to ``timeout`` s; None if none came."""
-        deadline = time.monotonic() + timeout
         with self._cond:
-            while not self._queue:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return None
-                self._cond.wait(left)
+            if not self._cond.wait_for(lambda: bool(self._queue), timeout):
+                return None
             return self._queue.popleft()
 
     def wait_newer(self, count: int, timeout: float) -> ReceivedFrame | None:
         """The latest frame if its count exceeds ``count`` within ``timeout`` s, else None."""
-        deadline = time.monotonic() + timeout
+        def newer() -> bool:
+            return self._latest is not None and self._latest.count > count
+
         with self._cond:
-            while self._latest is None or self._latest.count <= count:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return None
-                self._cond.wait(left)
-            return self._latest
+            return self._latest if self._cond.wait_for(newer, timeout) else None
 
     def request_model_def(self) -> None:
         """Ask for the model definitions; the answer lands in :attr:`model_def`."""
