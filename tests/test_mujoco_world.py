@@ -250,3 +250,13 @@ def test_a_process_that_simulates_can_render_without_mujoco_gl_set() -> None:
     )
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.strip().endswith("True"), r.stdout
+
+
+def test_physics_defaults_are_the_deployments() -> None:
+    from services.sim.mjcf import physics_settings
+    from shared.deployment import SimConfig
+
+    assert PhysicsSettings() == physics_settings(SimConfig())
+    assert physics_settings(SimConfig(friction=1.0, flipper_kp=20.0)) == PhysicsSettings(
+        friction=1.0, flipper_kp=20.0
+    )

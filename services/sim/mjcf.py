@@ -25,12 +25,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
 from numpy.typing import NDArray
 
+from shared.deployment import SimConfig
 from shared.elevation import ElevationMap
 from shared.robot import RobotModel
 
@@ -42,20 +42,27 @@ BELT_ENABLE = 1e-9  # rad/s: the belts' spin in the model, only to enable surfac
 MIN_RELIEF = 1e-3  # m: the height field's vertical size when the map is flat
 
 
+def _sim_default(name: str) -> float:
+    """The default of ``SimConfig``'s field ``name``: the physics defaults live there only."""
+    return float(SimConfig.model_fields[name].default)
+
+
 @dataclass(frozen=True)
 class PhysicsSettings:
-    """What the physics model needs beyond the robot file (``SimConfig`` carries them)."""
+    """What the physics model needs beyond the robot file. The deployment's ``[sim]``
+    section (``SimConfig``) carries the first ten (:func:`physics_settings`), and their
+    defaults are its own; the last three are the model's constants."""
 
-    friction: float = 0.7
-    timestep: float = 0.002
-    hfield_resolution: float = 0.01
-    track_spacing: float = 0.015
-    flipper_spacing: float = 0.02
-    flipper_mass: float = 0.05
-    belly_clearance: float = 0.01
-    flipper_kp: float = 60.0
-    flipper_kv: float = 0.5
-    flipper_torque_max: float = 3.0
+    friction: float = _sim_default("friction")
+    timestep: float = _sim_default("physics_timestep")
+    hfield_resolution: float = _sim_default("hfield_resolution")
+    track_spacing: float = _sim_default("track_spacing")
+    flipper_spacing: float = _sim_default("flipper_spacing")
+    flipper_mass: float = _sim_default("flipper_mass")
+    belly_clearance: float = _sim_default("belly_clearance")
+    flipper_kp: float = _sim_default("flipper_kp")
+    flipper_kv: float = _sim_default("flipper_kv")
+    flipper_torque_max: float = _sim_default("flipper_torque_max")
     flipper_damping: float = 0.05
     flipper_armature: float = 0.002
     solref_timeconst: float = 0.005
@@ -116,7 +123,7 @@ class Terrain:
         return ((self.heights - self.low) / self.relief).astype(np.float64).ravel()
 
 
-def physics_settings(sim: Any) -> PhysicsSettings:
+def physics_settings(sim: SimConfig) -> PhysicsSettings:
     """The physics settings of a ``SimConfig`` (its fields of the same names)."""
     return PhysicsSettings(
         friction=sim.friction,
