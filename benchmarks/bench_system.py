@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import os
 import signal
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -29,6 +30,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from shared.codec import decode, encode  # noqa: E402
+from shared.deployment import FollowerConfig  # noqa: E402
 from shared.messages import (  # noqa: E402
     ErrorReply,
     ExecuteReply,
@@ -44,6 +46,8 @@ from tests.system_harness import Collector, stack, wait_for  # noqa: E402
 from tests.test_system_faults import _first_zero_after  # noqa: E402
 
 # METHOD's own 50 ms pose timer (the test harness's default is its 2x CI margin)
+FORWARD_SPEED = FollowerConfig().forward_speed  # m/s: how long the run takes
+
 SECTIONS = {"mapper": {"map": "flat"}, "sim": {"map": "flat"}, "follower": {"pose_timeout": 0.05}}
 
 
@@ -108,6 +112,22 @@ def main() -> int:
         mocaps = Collector(st.session, k.sim_mocap)
         run_id = _execute(st, status, args.length)
         t_follow = time.monotonic()
+        # the floor: a thread that only wakes every 10 ms, beside the system, at the control
+        # path's priority
+        timer = subprocess.Popen(
+            [
+                sys.executable,
+                str(Path(__file__).with_name("bench_timer.py")),
+                "--duration",
+                f"{0.9 * args.length / FORWARD_SPEED:.1f}",
+                "--fifo",
+                str(args.realtime_priority),
+                "--label",
+                "a 100 Hz timer thread beside the system",
+            ],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
 
         def done() -> bool:
             s = _status(status)
@@ -115,6 +135,7 @@ def main() -> int:
 
         wait_for(done, 600, "the run's end", period=0.1)
         t_end = time.monotonic()
+        timer_line = timer.communicate(timeout=60)[0].strip()
         final = _status(status)
         pose_t = {decode(d, Pose).source_stamp: t for t, d in poses.snapshot()}
         cmds = [(t, decode(d, ServoCommand)) for t, d in commands.snapshot()]
@@ -179,6 +200,7 @@ def main() -> int:
             f"  {name + ' period':<20}p50 {pct(per, 50):6.2f} ms  p99 {pct(per, 99):6.2f} ms"
             f"  max {per.max():6.2f} ms"
         )
+    print(f"  {timer_line}")
     print(
         f"mocap-to-pose       p50 {pct(bridge, 50):6.2f} ms  p99 {pct(bridge, 99):6.2f} ms"
         f"  max {bridge.max():6.2f} ms   (the tracker bridge's hop)"

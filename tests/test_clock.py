@@ -218,3 +218,19 @@ def test_the_pacer_ticks_on_its_period_and_does_not_make_up_for_late_ticks() -> 
     pacer.set_period(10.0)
     assert pacer.next(stop) is None
     assert all(x is not None and x >= 0 for x in lates)
+
+
+def test_the_pacer_wakes_a_lead_before_the_tick_and_waits_for_it() -> None:
+    from services.sim.main import Pacer
+
+    stop = threading.Event()
+    pacer = Pacer(0.05)
+    t0 = time.monotonic()
+    assert pacer.next(stop, lead=0.03) == 0.0
+    woke = time.monotonic()
+    assert woke < pacer.due() and woke - t0 >= 0.019  # 20 ms in, before the 50 ms tick
+    assert pacer.wait_due(stop) and time.monotonic() >= pacer.due()
+    assert pacer.next(stop, lead=0.0) == 0.0 and time.monotonic() >= pacer.due()  # tick 2
+    stop.set()
+    assert pacer.next(stop, lead=0.01) is None
+    assert pacer.wait_due(stop) is False  # tick 3 not due yet, and stopped

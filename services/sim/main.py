@@ -56,6 +56,7 @@ log = logging.getLogger("flipper.sim")
 
 SWITCH_INTERVAL = 0.0005  # s: Python's thread switch interval in the world (default 5 ms)
 MAX_STEP = 0.05  # s: the most world time one step integrates (a slower step lags real time)
+FRAME_LEAD = 0.002  # s: the clock thread makes a tick's messages this long before sending them
 LATE_WARN_PERIODS = 2  # clock periods late: logged (evidence for a pose gap downstream)
 LATE_RESYNC_PERIODS = 5  # clock periods late: the clock re-synchronises (frames skipped)
 LOCKSTEP_WINDOW = 0.1  # s of world time: answers this recent mean the loop is closed
@@ -272,13 +273,23 @@ class Pacer:
             self.period = period
             self.rebase()
 
-    def next(self, stop: threading.Event) -> float | None:
-        """Wait for the next tick; how late it is (s, >= 0), or None once ``stop`` is set."""
+    def next(self, stop: threading.Event, lead: float = 0.0) -> float | None:
+        """Wait for the next tick, or until ``lead`` s before it; how late that is (s,
+        >= 0), or None once ``stop`` is set."""
         self.k += 1
-        wait = self._t0 + self.k * self.period - time.monotonic()
+        wait = self.due() - lead - time.monotonic()
         if wait > 0:
             return None if stop.wait(wait) else 0.0
         return -wait
+
+    def due(self) -> float:
+        """When the current tick (the k-th) is due (s, monotonic)."""
+        return self._t0 + self.k * self.period
+
+    def wait_due(self, stop: threading.Event) -> bool:
+        """Wait until the current tick is due; False once ``stop`` is set."""
+        wait = self.due() - time.monotonic()
+        return not (wait > 0 and stop.wait(wait))
 
 
 def _publish_on_ticks(
@@ -292,10 +303,11 @@ def _publish_on_ticks(
 ) -> None:
     """Every ``dt`` s on the clock: the mocap frame and the joint state, whatever a world step
     costs (the world is stepped on another thread; a slow step delays the world, not the
-    streams)."""
+    streams). Each tick's messages are made ``FRAME_LEAD`` s before it (the frame captured
+    then) and sent on it, so their period is the clock's, not the clock thread's work."""
     pacer = Pacer(dt)
     while not ctx.stop.is_set():
-        late = pacer.next(ctx.stop)
+        late = pacer.next(ctx.stop, lead=FRAME_LEAD)
         if late is None:
             return
         if late > LATE_WARN_PERIODS * dt:
@@ -315,8 +327,13 @@ def _publish_on_ticks(
             position, quat, lost = state.position, state.quat, state.lost
             tracks, fl, sim_time = state.tracks, state.flippers, state.sim_time
         mocap.observe(now, sim_time, position, quat, valid=not lost)
-        for pose in mocap.due(now):
-            pub_mocap.put(encode(pose))
+        frames = mocap.due(max(now, pacer.due()))
+        wire = [encode(pose) for pose in frames]
+        joints = encode(_joints_message(tracks, fl))
+        if not pacer.wait_due(ctx.stop):
+            return
+        for pose, data in zip(frames, wire, strict=True):
+            pub_mocap.put(data)
             if natnet is not None:
                 natnet.server.send_pose(
                     natnet.body_id,
@@ -325,7 +342,7 @@ def _publish_on_ticks(
                     pose.valid,
                     timestamp=pose.source_stamp,
                 )
-        pub_joints.put(encode(_joints_message(tracks, fl)))
+        pub_joints.put(joints)
 
 
 def _joints_message(tracks: np.ndarray, flippers: np.ndarray) -> SimJointsState:
