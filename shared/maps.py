@@ -504,10 +504,14 @@ def _corners(name: str, p: Mapping[str, float]) -> FloatArray:
     return np.stack([x, y], axis=1)
 
 
-def _axis(lo: float, hi: float, res: float) -> FloatArray:
-    """Cell-centre coordinates (multiples of ``res``) from <= lo - margin to >= hi + margin."""
-    k0 = math.floor((lo - _MARGIN) / res + _TOL)
-    k1 = math.ceil((hi + _MARGIN) / res - _TOL)
+def _axis_range(lo: float, hi: float, res: float) -> tuple[int, int]:
+    """The first and last cell index (multiples of ``res``) of an axis from <= lo - margin
+    to >= hi + margin."""
+    return math.floor((lo - _MARGIN) / res + _TOL), math.ceil((hi + _MARGIN) / res - _TOL)
+
+
+def _axis(k0: int, k1: int, res: float) -> FloatArray:
+    """Cell-centre coordinates of the cells k0..k1 (:func:`_axis_range`)."""
     return np.arange(k0, k1 + 1, dtype=np.float64) * res
 
 
@@ -556,13 +560,15 @@ def make_scenario(
     _check_params(name, p)
     res = p["resolution"]
     pts = np.vstack([_point("start", start), _point("goal", goal), _corners(name, p)])
-    xs = _axis(float(pts[:, 0].min()), float(pts[:, 0].max()), res)
-    ys = _axis(float(pts[:, 1].min()), float(pts[:, 1].max()), res)
-    if xs.size * ys.size > _MAX_CELLS:
+    kx = _axis_range(float(pts[:, 0].min()), float(pts[:, 0].max()), res)
+    ky = _axis_range(float(pts[:, 1].min()), float(pts[:, 1].max()), res)
+    cols, rows = kx[1] - kx[0] + 1, ky[1] - ky[0] + 1
+    if cols * rows > _MAX_CELLS:  # checked before anything of that size is made
         raise MapError(
-            f"{name}: a {ys.size} x {xs.size} grid is too large (over {_MAX_CELLS} cells); "
+            f"{name}: a {rows} x {cols} grid is too large (over {_MAX_CELLS} cells); "
             f"use a coarser resolution"
         )
+    xs, ys = _axis(*kx, res), _axis(*ky, res)
     x, y = np.meshgrid(xs, ys)  # rows = y, cols = x
     heights = np.zeros_like(x) if name == "flat" else _obstacle_heights(name, p, x, y)
     return ElevationMap(heights, res, (float(xs[0]), float(ys[0])), format_scenario(name, given))

@@ -15,7 +15,9 @@ class PlannerConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    step: float = Field(0.015, gt=0, le=0.2, description="Delta_x: advance per step (m)")
+    step: float = Field(
+        0.015, ge=0.001, le=0.2, description="Delta_x: advance per step (m), 1 mm to 0.2 m"
+    )
     height_step: float = Field(0.025, gt=0, description="Delta_h between sampled heights (m)")
     height_samples: int = Field(4, ge=1, le=20, description="K: heights D(P) + k Delta_h")
     cost_points: int = Field(11, ge=2, description="n: points on the base's middle line")

@@ -215,6 +215,15 @@ BAD_INPUT: dict[str, tuple[Callable[[Path], list[str]], tuple[str, ...]]] = {
     ),
     "step zero": (_case_args(FLAT, "--goal", "0.3", "0", "--step", "0"), ("--step",)),
     "step negative": (_case_args(FLAT, "--goal", "0.3", "0", "--step", "-0.01"), ("--step",)),
+    # a step this small would mean 1e9 steps: refused at once, not an exhausted memory
+    "step absurdly small": (
+        _case_args(FLAT, "--goal", "0.3", "0", "--step", "1e-9"),
+        ("--step", "0.001"),
+    ),
+    "scenario resolution absurdly fine": (
+        _case_args("flat:resolution=1e-9"),
+        ("too large", "coarser resolution"),
+    ),
     "config unknown field": (_case_config("beam_widht = 3\n"), ("config", "beam_widht")),
     "config bad value": (_case_config("beam_width = 0\n"), ("config", "beam_width")),
     "config not TOML": (_case_config("beam_width = = 3\n"), ("config", "TOML")),
