@@ -367,6 +367,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         )
     if summary.get("stopped_by_host_stall"):
         verdict += " (the host froze: a CPU ran none of its processes for tens of ms)"
+    for w in summary.get("warnings", []):
+        sys.stdout.write(f"flipper demo: warning: {w}\n")
     sys.stdout.write(
         f"flipper demo: {verdict}: final position error "
         f"{_mm(summary.get('final_position_error'))}, max lateral error "

@@ -31,6 +31,10 @@ are the track surface speeds in m/s.
 - ``success``: the follower reported ``done``, never ``stopped``, the last valid tracked O is
   within ``final_tolerance`` (3-D distance) of the plan's last configuration's O and the largest
   lateral deviation is within ``corridor``.
+- Attitude (not part of ``success``, the paper's criteria; warned about in ``warnings``): the
+  time the tracked pitch or roll was beyond the robot file's limits
+  (``attitude_outside_limits_s``), and the time it was more than ``ATTITUDE_ERROR_WARN`` off
+  the target configuration's (``attitude_error_over_warn_s``).
 
 Matplotlib is used through ``Figure`` + ``FigureCanvasAgg`` only (no pyplot).
 """
@@ -89,6 +93,7 @@ LOG_SCHEMA = "flipper.run_log/1"
 SUMMARY_SCHEMA = "flipper.run_report/1"
 DEFAULT_FINAL_TOLERANCE = 0.03  # m
 DEFAULT_CORRIDOR = 0.05  # m, METHOD section 6
+ATTITUDE_ERROR_WARN = math.radians(15.0)  # rad: a pitch or roll error the report warns about
 STATE_DONE = "done"
 STATE_STOPPED = "stopped"
 QUATERNION_TOLERANCE = 1e-3  # as shared.pose.matrix_from_quaternion
@@ -505,6 +510,61 @@ def _num(v: float | np.floating[Any] | None) -> float | None:
     return f if math.isfinite(f) else None
 
 
+def _extreme(a: FloatArray, pick: Any) -> float | None:
+    a = a[np.isfinite(a)]
+    return float(pick(a)) if a.size else None
+
+
+def _outside_limits(a: RunAnalysis, robot: RobotModel) -> BoolArray:
+    """(n,) whether each used pose's pitch or roll is beyond the robot's limits."""
+    lim = robot.limits
+    return (
+        (a.pitch < lim.pitch_min)
+        | (a.pitch > lim.pitch_max)
+        | (a.roll < lim.roll_min)
+        | (a.roll > lim.roll_max)
+    )
+
+
+def _attitude_error_over_warn(a: RunAnalysis) -> BoolArray:
+    """(n,) whether each used pose's pitch or roll error exceeds ``ATTITUDE_ERROR_WARN``."""
+    return (np.abs(a.pitch_error) > ATTITUDE_ERROR_WARN) | (
+        np.abs(a.roll_error) > ATTITUDE_ERROR_WARN
+    )
+
+
+def _time_where(t: FloatArray, flag: BoolArray) -> float:
+    """The time (s) ``flag`` (n,) held over the samples at times ``t`` (n,): each flagged
+    sample counts until the next sample (the last one, zero)."""
+    if t.size < 2:
+        return 0.0
+    dt = np.diff(t)
+    return float(dt[flag[:-1]].sum())
+
+
+def attitude_warnings(summary: Mapping[str, Any], robot: RobotModel) -> list[str]:
+    """The report's warnings about the tracked attitude (see the module docstring)."""
+    out = []
+    lim = robot.limits
+    if summary.get("attitude_outside_limits_s"):
+        out.append(
+            f"the tracked pitch or roll was beyond the robot's limits for "
+            f"{summary['attitude_outside_limits_s']:.2f} s (pitch "
+            f"{math.degrees(summary['min_pitch']):.1f} to {math.degrees(summary['max_pitch']):.1f}"
+            f" deg against {math.degrees(lim.pitch_min):.0f} to {math.degrees(lim.pitch_max):.0f};"
+            f" |roll| up to {math.degrees(summary['max_abs_roll']):.1f} deg against "
+            f"{math.degrees(max(-lim.roll_min, lim.roll_max)):.0f}): see orientation.png"
+        )
+    if summary.get("attitude_error_over_warn_s"):
+        out.append(
+            f"the tracked pitch or roll was more than {math.degrees(ATTITUDE_ERROR_WARN):.0f} deg"
+            f" off the plan's for {summary['attitude_error_over_warn_s']:.2f} s (pitch error up"
+            f" to {math.degrees(summary['max_pitch_error']):.1f} deg, roll error up to "
+            f"{math.degrees(summary['max_roll_error']):.1f} deg): see orientation.png"
+        )
+    return out
+
+
 def _max_abs(a: FloatArray) -> float | None:
     a = np.abs(a[np.isfinite(a)])
     return float(a.max()) if a.size else None
@@ -613,6 +673,11 @@ def run_summary(
         "rms_roll_error": _rms(a.roll_error),
         "rms_yaw_error": _rms(a.yaw_error),
         "max_flipper_lag": _max_abs(a.flipper_lag.reshape(-1)),
+        "min_pitch": _extreme(a.pitch, min),
+        "max_pitch": _extreme(a.pitch, max),
+        "max_abs_roll": _max_abs(a.roll),
+        "attitude_outside_limits_s": _time_where(a.pose_t, _outside_limits(a, robot)),
+        "attitude_error_over_warn_s": _time_where(a.pose_t, _attitude_error_over_warn(a)),
         "poses": a.poses_received,
         "valid_poses": int(a.pose_t.size),
         **_prefixed("pose", period_stats(log.pose_t)),
@@ -1214,7 +1279,7 @@ def write_run_report(
     out.mkdir(parents=True, exist_ok=True)
 
     write_json_atomic(out / "plan.json", plan_doc)
-    warnings: list[str] = []
+    warnings: list[str] = attitude_warnings(summary, robot)
     figures: list[str] = []
     if _write_plan_figure(out / "plan.png", plan_doc, robot, emap, warnings):
         figures.append("plan.png")

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +19,7 @@ from shared.maps import load_map
 from shared.plan_io import dicts_to_configurations, load_plan, plan_to_dict
 from shared.planner import Planner
 from shared.planner_config import PlannerConfig
-from shared.pose import rigid_body_pose
+from shared.pose import base_from_rigid_body, rigid_body_pose
 from shared.robot import RobotModel, load_robot
 from shared.run_report import (
     REPORT_FILES,
@@ -306,6 +307,33 @@ def test_perfect_run_succeeds(plan_doc: dict[str, Any], robot: RobotModel) -> No
     assert s["duration"] == pytest.approx(7.0, abs=0.05)
     assert s["drive_duration"] == pytest.approx(6.0, abs=0.15)
     assert s["max_flipper_lag"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_attitude_beyond_the_limits_and_far_off_the_plan_is_warned_about(
+    plan_doc: dict[str, Any], robot: RobotModel, tmp_path: Path
+) -> None:
+    good = synthetic_log(plan_doc, robot, seed=3)
+    s = run_summary(plan_doc, good, robot)
+    assert s["attitude_outside_limits_s"] == 0.0 and s["attitude_error_over_warn_s"] == 0.0
+    assert s["min_pitch"] == pytest.approx(0.0, abs=1e-9)
+    # nose up past pitch_min for the poses in [2, 2.5) s: the robot tipping back
+    lim = robot.limits
+    t = good.pose_t
+    bad = (t >= 2.0) & (t < 2.5)
+    o, yaw, pitch, roll = base_from_rigid_body(good.pose_position, good.pose_quaternion, robot)
+    pitch = np.where(bad, lim.pitch_min - math.radians(8.0), pitch)
+    pos, quat = rigid_body_pose(o, yaw, pitch, roll, robot)
+    log = replace(good, pose_position=pos, pose_quaternion=quat)
+    s = run_summary(plan_doc, log, robot)
+    assert s["min_pitch"] == pytest.approx(lim.pitch_min - math.radians(8.0), abs=1e-9)
+    # the flagged poses count until the next pose: 0.5 s within a pose's jitter
+    assert s["attitude_outside_limits_s"] == pytest.approx(0.5, abs=0.012)
+    assert s["attitude_error_over_warn_s"] == pytest.approx(0.5, abs=0.012)
+    assert s["success"] is True  # the paper's criteria only: the attitude is warned about
+    summary = write_run_report(plan_doc, log, robot, tmp_path)
+    assert len(summary["warnings"]) == 2, summary["warnings"]
+    assert "beyond the robot's limits for 0.5" in summary["warnings"][0]
+    assert "more than 15 deg off the plan's" in summary["warnings"][1]
 
 
 def test_run_ending_short_fails(plan_doc: dict[str, Any], robot: RobotModel) -> None:
