@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import shutil
 import sys
 import threading
 import time
@@ -112,11 +113,48 @@ class StatusWatcher:
         self._sub.undeclare()
 
 
+class LiveLine:
+    """The live status line: on a terminal, one line rewritten in place, cut to the
+    terminal's width (a wrapped line would leave its rows behind); elsewhere (a log file, CI)
+    a full line every ``period`` s at most, and whenever the text's first word (the state)
+    changes."""
+
+    def __init__(self, out: Any = None, period: float = 1.0) -> None:
+        self.out = sys.stdout if out is None else out
+        self.tty = bool(getattr(self.out, "isatty", lambda: False)())
+        self.period = period
+        self._last_t = -math.inf
+        self._last_state: str | None = None
+        self._open = False
+
+    def show(self, text: str) -> None:
+        if self.tty:
+            width = max(20, shutil.get_terminal_size().columns - 1)
+            self.out.write("\r" + text[:width].ljust(width))
+            self._open = True
+        else:
+            now = time.monotonic()
+            state = text.split(" ", 1)[0]
+            if now - self._last_t < self.period and state == self._last_state:
+                return
+            self._last_t, self._last_state = now, state
+            self.out.write(text + "\n")
+        self.out.flush()
+
+    def end(self) -> None:
+        """End the line (on a terminal: move below it)."""
+        if self._open:
+            self.out.write("\n")
+            self.out.flush()
+            self._open = False
+
+
 def watch_run(
     session: Any, keys: Keys, run_id: str | None, *, live: bool = True, timeout: float = 3600.0
 ) -> FollowerStatus | None:
     """Print the status line of the run until it is done or stopped; its last status."""
     w = StatusWatcher(session, keys)
+    line = LiveLine()
     last: FollowerStatus | None = None
     deadline = time.monotonic() + timeout
     try:
@@ -124,21 +162,23 @@ def watch_run(
             st = w.next(2.0)
             if st is None:
                 if last is not None:
-                    sys.stdout.write("\n(no status from the follower for 2 s)\n")
+                    line.end()
+                    sys.stdout.write("(no status from the follower for 2 s)\n")
                     sys.stdout.flush()
                 continue
             if run_id is not None and st.run_id != run_id:
                 continue
             last = st
             if live:
-                sys.stdout.write("\r" + status_line(st)[:200].ljust(200))
-                sys.stdout.flush()
+                line.show(status_line(st))
             if st.state in ("done", "stopped"):
+                if live and not line.tty:
+                    line.period = 0.0
+                    line.show(status_line(st))  # the last state, always
                 break
     finally:
         w.close()
-        if live:
-            sys.stdout.write("\n")
+        line.end()
     return last
 
 
@@ -230,14 +270,16 @@ def _cmd_status(args: argparse.Namespace) -> int:
                     sys.stdout.write(status_line(st) + "\n")
                     return EXIT_OK
                 stop = threading.Event()
+                line = LiveLine()
                 try:
                     while not stop.is_set():
                         st = w.next(1.0)
                         if st is not None:
-                            sys.stdout.write("\r" + status_line(st)[:200].ljust(200))
-                            sys.stdout.flush()
+                            line.show(status_line(st))
                 except KeyboardInterrupt:
-                    sys.stdout.write("\n")
+                    pass
+                finally:
+                    line.end()
                 return EXIT_OK
             finally:
                 w.close()
