@@ -200,11 +200,24 @@ GC_PAUSE_WARN = 0.005  # s: a garbage collection this long is logged (it delays 
 class GcPauseLog:
     """Times every garbage collection of this process (``gc.callbacks``) and logs, rate
     limited, those longer than ``threshold`` seconds: such a pause stops every thread of a
-    service, so a late pose or command can be traced to it in the service's log."""
+    service, so a late pose or command can be traced to it in the service's log.
 
-    def __init__(self, log: logging.Logger, threshold: float = GC_PAUSE_WARN) -> None:
+    While ``serving`` is False (a service starting up: nothing waits on it yet) long
+    collections are logged at DEBUG only and not counted. ``level``: the level of the lines
+    once serving (a service off the control path, whose pauses delay no loop, uses INFO)."""
+
+    def __init__(
+        self,
+        log: logging.Logger,
+        threshold: float = GC_PAUSE_WARN,
+        *,
+        serving: bool = True,
+        level: int = logging.WARNING,
+    ) -> None:
         self.log = log
         self.threshold = threshold
+        self.serving = serving
+        self.level = level
         self.longest = 0.0
         self.count = 0
         self._t0 = 0.0
@@ -226,13 +239,21 @@ class GcPauseLog:
         if self._quiet:
             return
         took = time.perf_counter() - self._t0
+        if not self.serving:
+            if took >= self.threshold:
+                self.log.debug(
+                    "garbage collection of generation %d took %.1f ms while starting up",
+                    info.get("generation", -1),
+                    took * 1e3,
+                )
+            return
         self.longest = max(self.longest, took)
         if took >= self.threshold:
             self.count += 1
             log_limited(
                 self.log,
                 "gc-pause",
-                logging.WARNING,
+                self.level,
                 "garbage collection of generation %d took %.1f ms (%d objects freed)",
                 info.get("generation", -1),
                 took * 1e3,
@@ -275,6 +296,8 @@ class ServiceContext:
             with self.gc_log.quiet() if self.gc_log is not None else nullcontext():
                 gc.collect()
             gc.freeze()
+            if self.gc_log is not None:
+                self.gc_log.serving = True
             self.token = self.session.liveliness().declare_token(self.keys.alive(self.name))
             self.log.info("ready")
 
@@ -340,7 +363,9 @@ def run_service(
         log.error("%s", exc)
         return EXIT_RUNTIME
     code = EXIT_OK
-    gc_log = GcPauseLog(log)
+    # serving from ctx.ready(); a pause is worth a warning on the control path only
+    control_path = name in sched.realtime_services
+    gc_log = GcPauseLog(log, serving=False, level=logging.WARNING if control_path else logging.INFO)
     gc_log.install()
     try:
         log.info(

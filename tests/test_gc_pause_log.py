@@ -45,3 +45,25 @@ def test_short_collections_are_timed_but_not_logged(caplog: pytest.LogCaptureFix
     assert watch.count == 0
     assert 0.0 < watch.longest < 10.0
     assert not caplog.records
+
+
+def test_collections_while_starting_up_are_not_warned_about(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    log = logging.getLogger("test.gc.startup")
+    _garbage(1000)
+    watch = GcPauseLog(log, threshold=0.0, serving=False)
+    watch.install()
+    try:
+        with caplog.at_level(logging.DEBUG, logger="test.gc.startup"):
+            gc.collect(2)
+            assert watch.count == 0 and watch.longest == 0.0
+            assert all(r.levelno == logging.DEBUG for r in caplog.records)
+            assert any("starting up" in r.getMessage() for r in caplog.records)
+            watch.serving = True  # ready: from now on a long one is a warning
+            _garbage(1000)
+            gc.collect(2)
+    finally:
+        watch.remove()
+    assert watch.count >= 1
+    assert any(r.levelno == logging.WARNING for r in caplog.records)
