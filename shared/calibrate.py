@@ -378,7 +378,8 @@ def add_calibrate_command(sub: Any) -> None:
     p = sub.add_parser(
         "calibrate",
         help="guided bring-up: flipper zeros and directions, mocap",
-        description=(__doc__ or "").split("\n\n")[0],
+        description="The guided bring-up of a real robot's servos and its mocap frame: step by"
+        " step, each said before it is done, the operator answering at a prompt.",
     )
     p.add_argument("--robot", required=True, help="the robot file to calibrate")
     p.add_argument("--port", help="serial port (default: the robot file's)")

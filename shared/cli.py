@@ -105,7 +105,9 @@ def _build_parser() -> argparse.ArgumentParser:
         prog=PROG,
         description="Configuration-space flipper planning on 3D terrain for tracked robots "
         "with four flippers.",
-        epilog="exit codes: 0 ok, 1 internal error, 2 bad input, 3 no valid path",
+        epilog="exit codes: 0 ok, 1 internal error (operator commands: no answer), 2 bad input,"
+        " 3 no valid path (operator commands: refused), 4 the run stopped or did not succeed"
+        " (execute --wait, demo)",
     )
     parser.add_argument(
         "-v", "--verbose", action="count", default=0, dest="verbose_main", help="debug logging"

@@ -40,7 +40,7 @@ from shared.recording import RUN_STREAMS, run_log_from_samples
 log = logging.getLogger("flipper.demo")
 
 DEFAULT_SCENARIO = "step:angle=20"
-DEFAULT_OUT = Path("out/run")
+DEFAULT_OUT = Path("out/demo")
 TIMEOUT_STOPS = ("pose_stale", "servo_stale")  # stop reasons a host freeze can cause
 HOST_STALL_LOOKBACK = 0.25  # s before the stop's status in which a host stall explains it
 
@@ -399,10 +399,26 @@ def add_demo_command(sub: Any) -> None:
         help="the main job: run the whole system in simulation and write a run report",
         description="Start every service in simulation, plan over the scenario through the "
         "planner service, follow the plan in closed loop, and write a run report.",
+        epilog="exit codes: 0 the run succeeded, 1 the system could not run, 2 bad input,"
+        " 4 the run did not succeed (its report is written either way)",
     )
     p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="MAP (default %(default)s)")
-    p.add_argument("--start", nargs=2, type=float, default=[0.0, 0.0], metavar=("X", "Y"))
-    p.add_argument("--goal", nargs=2, type=float, default=[1.5, 0.0], metavar=("X", "Y"))
+    p.add_argument(
+        "--start",
+        nargs=2,
+        type=float,
+        default=[0.0, 0.0],
+        metavar=("X", "Y"),
+        help="S_middle,2's start (m; default 0 0)",
+    )
+    p.add_argument(
+        "--goal",
+        nargs=2,
+        type=float,
+        default=[1.5, 0.0],
+        metavar=("X", "Y"),
+        help="(default 1.5 0)",
+    )
     p.add_argument("--step", type=float, help="planner step (m)")
     p.add_argument("--out", default=str(DEFAULT_OUT), help="report folder (default %(default)s)")
     p.add_argument("--replay", metavar="BAG", help="replay a recorded run instead (pose only)")

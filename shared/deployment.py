@@ -227,7 +227,9 @@ class ServoDriverConfig(_Section):
 class SimConfig(_Section):
     robot: str | None = None
     map: str = Field("step:angle=20", description="the world's terrain (any MAP form)")
-    start: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="x, y of O and yaw")
+    start: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0), description="x, y of O (m) and yaw (rad)"
+    )
     start_flippers: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     rate: float = Field(100.0, gt=0, description="Hz of the world step and sim/mocap")
     mocap_noise_position: float = Field(0.0, ge=0, description="m, std dev per axis")

@@ -1,4 +1,4 @@
-"""``flipper experiment``: the paper's experiment table, run in the MuJoCo world (issue 5).
+"""``flipper experiment``: the paper's experiment table, run in the MuJoCo world.
 
 Per case (a map: by default the paper's step, ramp and iramp rotated 0 to 45 deg by 5 deg):
 
@@ -809,7 +809,9 @@ def add_experiment_command(sub: Any) -> None:
     p = sub.add_parser(
         "experiment",
         help="the paper's experiment table in the MuJoCo world (planned and baseline runs)",
-        description=__doc__.split("\n\n")[0] if __doc__ else None,
+        description="The paper's experiment table in the MuJoCo world: per case, plan, then"
+        " follow the plan in closed loop from perturbed starts, and the same with the baseline"
+        " (the straight path, flippers held); writes a table beside the paper's real runs.",
     )
     p.add_argument(
         "--cases",
@@ -817,10 +819,18 @@ def add_experiment_command(sub: Any) -> None:
         help="'paper' (step, ramp, iramp at 0..45 deg: 30 cases) or MAP specs separated by ';'",
     )
     p.add_argument("--starts", type=int, default=3, help="perturbed starts per case (default 3)")
-    p.add_argument("--friction", default="0.7", help="friction, or a comma-separated sweep")
-    p.add_argument("--seed", type=int, default=0, help="seed of the starts and the mocap noise")
+    p.add_argument(
+        "--friction",
+        default="0.7",
+        help="friction, or a comma-separated sweep (default %(default)s)",
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of the starts and the mocap noise (default 0)"
+    )
     p.add_argument("--planner-config", type=Path, help="TOML of planner settings")
-    p.add_argument("--max-time", type=float, default=90.0, help="s of world time per run")
+    p.add_argument(
+        "--max-time", type=float, default=90.0, help="s of world time per run (default %(default)s)"
+    )
     p.add_argument(
         "--engine",
         choices=ENGINES,

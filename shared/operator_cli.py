@@ -346,14 +346,27 @@ def _cmd_map_patch(args: argparse.Namespace) -> int:
 
 def add_operator_commands(sub: Any) -> None:
     """Add up, execute, stop, status and map to the ``flipper`` sub-command parser."""
-    p = sub.add_parser("up", help="start the services of a launch spec and watch them")
+    p = sub.add_parser(
+        "up",
+        help="start the services of a launch spec and watch them",
+        description="Start every service of the launch spec as its own process, each once the"
+        " one before is seen alive, prefix their output, and stop them all (last first) on"
+        " Ctrl-C or as soon as one dies.",
+    )
     p.add_argument("spec", nargs="?", help="launch spec (default: compose/sim.launch.toml)")
     p.set_defaults(func=_cmd_up)
 
     p = sub.add_parser("execute", help="have the follower drive a plan")
     p.add_argument("plan", nargs="?", metavar="PLAN.json", help="a plan file (flipper plan --out)")
-    p.add_argument("--from", dest="from_", nargs=2, type=float, metavar=("X", "Y"))
-    p.add_argument("--to", nargs=2, type=float, metavar=("X", "Y"))
+    p.add_argument(
+        "--from",
+        dest="from_",
+        nargs=2,
+        type=float,
+        metavar=("X", "Y"),
+        help="instead of PLAN.json: the follower asks the planner for a plan from S_middle,2 here",
+    )
+    p.add_argument("--to", nargs=2, type=float, metavar=("X", "Y"), help="... to here (m)")
     p.add_argument("--step", type=float, help="planner step (m), with --from/--to")
     p.add_argument("--wait", action="store_true", help="follow the run's status until it ends")
     p.add_argument("--timeout", type=float, default=660.0, help="s to wait for the answer")
@@ -366,7 +379,7 @@ def add_operator_commands(sub: Any) -> None:
     p.set_defaults(func=_cmd_stop)
 
     p = sub.add_parser("status", help="the follower's status (--watch: a live line)")
-    p.add_argument("--watch", action="store_true")
+    p.add_argument("--watch", action="store_true", help="a live line until Ctrl-C")
     p.add_argument("--timeout", type=float, default=3.0, help="s to wait for a status")
     _zenoh_options(p)
     p.set_defaults(func=_cmd_status)

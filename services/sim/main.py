@@ -489,7 +489,9 @@ def _step_world(
 
 def _args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--map", help="the world's terrain: MAP (scenario spec, .npz or .png)")
-    p.add_argument("--start", nargs=3, type=float, metavar=("X", "Y", "YAW"), help="O and yaw")
+    p.add_argument(
+        "--start", nargs=3, type=float, metavar=("X", "Y", "YAW"), help="O (m) and yaw (rad)"
+    )
     p.add_argument("--mocap-noise", type=float, help="m, std dev of the mocap position noise")
     p.add_argument("--mocap-latency", type=float, help="s")
     p.add_argument("--physics", choices=("quasi_static", "mujoco"), help="the world's model")

@@ -388,6 +388,7 @@ class NatNetClient:
 
     def wait_newer(self, count: int, timeout: float) -> ReceivedFrame | None:
         """The latest frame if its count exceeds ``count`` within ``timeout`` s, else None."""
+
         def newer() -> bool:
             return self._latest is not None and self._latest.count > count
 
