@@ -469,10 +469,15 @@ def is_simulated(cfg: DeploymentConfig) -> bool:
     return cfg.servo_driver.backend == "sim" or cfg.tracker_bridge.source == "sim" or cfg.sim.wire
 
 
-def _problems(exc: ValidationError) -> str:
-    return "; ".join(
-        f"{'.'.join(str(x) for x in err['loc']) or '(file)'}: {err['msg']}" for err in exc.errors()
-    )
+def _problems(exc: ValidationError, sources: Mapping[str, str] | None = None) -> str:
+    """The validation errors, one ``key: message`` each; a key that ``sources`` (dotted key
+    -> where it came from) names gets its source, e.g. ``(from FLIPPER_FOLLOWER__NOPE)``."""
+    out = []
+    for err in exc.errors():
+        key = ".".join(str(x) for x in err["loc"])
+        src = (sources or {}).get(key)
+        out.append(f"{key or '(file)'}{f' (from {src})' if src else ''}: {err['msg']}")
+    return "; ".join(out)
 
 
 def _set_dotted(data: dict[str, Any], path: list[str], value: Any) -> None:
@@ -514,25 +519,29 @@ def load_deployment(
     """
     env = os.environ if environ is None else environ
     data: dict[str, Any] = {}
-    where = "defaults"
+    where = ""  # the file's path, when there is one
     if path is None and env.get("FLIPPER_CONFIG"):
         path = env["FLIPPER_CONFIG"]
     if path is not None:
         data = read_toml(Path(path), "deployment file", DeploymentError)
-        where = str(path)
+        where = f"{path}: "
+    sources: dict[str, str] = {}  # dotted key -> the variable or option that set it
     env_data: dict[str, Any] = {}
     for name, raw in env.items():
         if not name.startswith("FLIPPER_") or "__" not in name:
             continue
         section, _, field = name[len("FLIPPER_") :].lower().partition("__")
-        _set_dotted(env_data, [section, *field.split("__")], _env_value(raw))
+        keys = [section, *field.split("__")]
+        _set_dotted(env_data, keys, _env_value(raw))
+        sources[".".join(keys)] = name
     data = _merge(data, env_data)
     over: dict[str, Any] = {}
     for key, value in (overrides or {}).items():
         if value is not None:
             _set_dotted(over, key.split("."), value)
+            sources[key] = "the command line"
     data = _merge(data, over)
     try:
         return DeploymentConfig.model_validate(data)
     except ValidationError as exc:
-        raise DeploymentError(f"{where}: {_problems(exc)}") from None
+        raise DeploymentError(f"{where}{_problems(exc, sources)}") from None

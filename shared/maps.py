@@ -161,6 +161,8 @@ def _names(names: set[str]) -> str:
 
 def _read_npz_arrays(p: Path) -> dict[str, NDArray[np.generic]]:
     """Every array of the archive ``p``; MapError when it is not a readable npz."""
+    if p.is_file() and not zipfile.is_zipfile(p):
+        raise MapError(f"{p}: not an npz archive (an .npz is numpy's zip of named arrays)")
     try:
         loaded = np.load(p, allow_pickle=False)
     except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
@@ -579,8 +581,12 @@ def make_scenario(
 
 
 def _path_like(spec: str) -> bool:
+    """A path rather than a scenario: a separator, a map file's suffix, or an existing file
+    whose name has a suffix (a scenario's name has none)."""
     seps = {os.sep, "/"} | ({os.altsep} if os.altsep else set())
-    return any(s in spec for s in seps) or spec.lower().endswith((".npz", ".png"))
+    if any(s in spec for s in seps) or spec.lower().endswith((".npz", ".png")):
+        return True
+    return "." in spec and ":" not in spec and Path(spec).is_file()
 
 
 def load_map(

@@ -41,6 +41,7 @@ __all__ = [
 ]
 
 ENCODING = "msgpack"
+MCAP_MAGIC = b"\x89MCAP0\r\n"  # the first 8 bytes of every MCAP file
 # the RunLog's streams: key suffix -> name in RunLog
 RUN_STREAMS = {
     "tracker/pose": "pose",
@@ -141,6 +142,10 @@ def read_recording(path: Path | str) -> Recording:
         if isinstance(exc, RecordingError):
             raise
         if not rec.metadata and not rec.samples:
+            if not data.startswith(MCAP_MAGIC):
+                raise RecordingError(
+                    f"{p}: not an MCAP recording (it does not start with MCAP's magic bytes)"
+                ) from None
             raise RecordingError(f"{p}: not an MCAP recording: {exc}") from None
         rec.truncated = True
     if "run" not in rec.metadata:

@@ -111,7 +111,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
     try:
         results = report_runs(list(args.runs), args.out)
     except RunFileError as exc:
-        sys.stderr.write(f"flipper report: {exc}\n")
+        sys.stderr.write(f"flipper report: error: {exc}\n")
         return EXIT_BAD_INPUT
     for label, summary in results:
         verdict = "SUCCESS" if summary.get("success") else "FAILED"
