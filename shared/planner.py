@@ -745,6 +745,21 @@ class Planner:
                 raise AssertionError("internal: the chosen path fails a transition check")
         return res
 
+    def _reach_leaves_map(self, ctx: _Leg, pos: FloatArray) -> bool:
+        """Whether the rectangle the robot with S_middle,2 at ``pos`` (2,) can reach, flippers
+        stretched out along the heading, has a corner outside the map."""
+        g = self.robot.geometry
+        left = np.array([-ctx.d[1], ctx.d[0]])
+        back, front = -g.rear_flipper_length, g.base_length + g.front_flipper_length
+        corners = np.array(
+            [
+                pos + a * ctx.d + b * 0.5 * g.track_separation * left
+                for a in (back, front)
+                for b in (-1.0, 1.0)
+            ]
+        )
+        return not bool(self.grid.inside(corners[:, 0], corners[:, 1]).all())
+
     def _refuse(
         self,
         beams: list[_Beam],
@@ -759,6 +774,12 @@ class Planner:
             f"no valid configuration at s = {s:.3f} m ({pos[0]:.3f}, {pos[1]:.3f}): "
             f"every candidate failed, the furthest by the check '{check}'"
         )
+        if check != "outside_map" and self._reach_leaves_map(ctx, pos):
+            # cells outside the map block like unknown ones: the map may be what is missing
+            msg += (
+                "; the robot's reach there (flippers stretched out) leaves the map, whose cells"
+                " outside count as blocked: a larger map may have a path"
+            )
         ref = Refusal(float(s), (float(pos[0]), float(pos[1])), check, msg)
         return self._result(beams, ctx, stats, t0, ref)
 

@@ -159,6 +159,17 @@ def test_refusal_says_where_and_why(what: str) -> None:
     assert (r.assessment.fail == 0).all()
     if what == "unknown":
         assert np.isfinite(r.assessment.clearance).all()
+    assert "leaves the map" not in r.refusal.message  # the map is large enough here
+
+
+def test_refusal_at_the_map_edge_says_the_map_may_be_too_small() -> None:
+    """A flat 1 m map with the goal 0.2 m from its edge: the stretched-out front flipper would
+    reach past the edge, where cells block; the refusal says so besides its check."""
+    emap = ElevationMap(np.zeros((101, 101)), 0.01, (0.0, 0.0))
+    r = _plan(emap, (0.2, 0.5), (0.8, 0.5))
+    assert not r.ok and r.refusal is not None
+    assert "leaves the map" in r.refusal.message, r.refusal.message
+    assert r.refusal.s + 0.2 + 0.145 + 0.135 > 0.95  # near the edge, not anywhere
 
 
 @pytest.mark.parametrize("seed", range(4))
