@@ -93,6 +93,7 @@ def _setup_logging(verbosity: int) -> None:
     handler = _StderrHandler()
     handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
     logger.addHandler(handler)
+    logger.propagate = False  # one line per record, even where a service set up the root's
     logger.setLevel(logging.DEBUG if verbosity > 0 else logging.WARNING)
 
 

@@ -117,6 +117,8 @@ def _cmd_report(args: argparse.Namespace) -> int:
         verdict = "SUCCESS" if summary.get("success") else "FAILED"
         cut = " (the recording was cut short)" if summary.get("recording_truncated") else ""
         where = args.out if len(results) == 1 else args.out / label
+        for w in summary.get("warnings", []):
+            sys.stdout.write(f"flipper report: run {summary['run_id']}: warning: {w}\n")
         sys.stdout.write(
             f"flipper report: run {summary['run_id']}: {verdict}{cut}; report in {where}/\n"
         )

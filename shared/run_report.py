@@ -1293,8 +1293,8 @@ def write_run_report(
         figures.append(name)
     if save_log:
         log.to_npz(out / "run_log.npz")
-    for w in warnings:
-        _logger.warning("%s", w)
+    for w in warnings:  # the callers show them (flipper demo, flipper report)
+        _logger.info("%s", w)
     summary = {**summary, "figures": figures, "warnings": warnings, **extra_clean}
     write_json_atomic(out / "summary.json", summary)
     return summary
