@@ -45,9 +45,9 @@ from shared.messages import (  # noqa: E402
 from tests.system_harness import Collector, stack, wait_for  # noqa: E402
 from tests.test_system_faults import _first_zero_after  # noqa: E402
 
-# METHOD's own 50 ms pose timer (the test harness's default is its 2x CI margin)
 FORWARD_SPEED = FollowerConfig().forward_speed  # m/s: how long the run takes
 
+# METHOD's own 50 ms pose timer (the test harness's default is its 2x CI margin)
 SECTIONS = {"mapper": {"map": "flat"}, "sim": {"map": "flat"}, "follower": {"pose_timeout": 0.05}}
 
 

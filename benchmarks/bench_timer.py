@@ -1,8 +1,9 @@
 """How late this host wakes a thread that does nothing else: the floor under any 100 Hz loop.
 
-A cyclictest-style measurement: one thread sleeps to absolute deadlines every ``--period``
-s (``clock_nanosleep`` on CLOCK_MONOTONIC, TIMER_ABSTIME) and records how late each
-wake-up is, and the period between consecutive wake-ups. On a host where this thread's
+A cyclictest-style measurement: one thread sleeps until deadlines ``--period`` s apart on
+the monotonic clock (deadline k = t0 + k period, the sleep computed from the time left, as
+the services' loops do) and records how late each wake-up is, and the period between
+consecutive wake-ups. On a host where this thread's
 period p99 is more than 1 ms off, no chain of processes woken at 100 Hz can keep a command
 period p99 within 1 ms of 10 ms. Prints p50/p99/max (prints figures; not a test).
 ``benchmarks/bench_system.py`` runs it beside the system.
@@ -58,7 +59,10 @@ def main() -> int:
     if args.cpu is not None:
         os.sched_setaffinity(0, {args.cpu})
     if args.fifo:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.fifo))
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.fifo))
+        except PermissionError:
+            ap.error("--fifo needs CAP_SYS_NICE (root, or setcap cap_sys_nice on python)")
     late, periods = measure(args.period, args.duration)
     print(report(args.label, late, periods, args.period), flush=True)
     return 0

@@ -234,7 +234,12 @@ class SimConfig(_Section):
     rate: float = Field(100.0, gt=0, description="Hz of the world step and sim/mocap")
     mocap_noise_position: float = Field(0.0, ge=0, description="m, std dev per axis")
     mocap_noise_angle: float = Field(0.0, ge=0, description="rad, std dev per axis")
-    mocap_latency: float = Field(0.0, ge=0, description="s")
+    mocap_latency: float = Field(
+        0.0,
+        ge=0,
+        description="s: a mocap frame is sent on the first tick at least this long after its"
+        " own (the clock makes each frame 2 ms before its tick)",
+    )
     track_slip: float = Field(0.0, ge=0, lt=1, description="fraction of track speed lost")
     flipper_speed_max: float = Field(4.8, gt=0, description="rad/s the flipper motors turn at most")
     track_time_constant: float = Field(0.02, ge=0, description="s, first-order track speed lag")
@@ -475,9 +480,18 @@ def _problems(exc: ValidationError, sources: Mapping[str, str] | None = None) ->
     out = []
     for err in exc.errors():
         key = ".".join(str(x) for x in err["loc"])
-        src = (sources or {}).get(key)
-        out.append(f"{key or '(file)'}{f' (from {src})' if src else ''}: {err['msg']}")
+        src = _source_of(key, sources or {})
+        out.append(f"{key or '(deployment)'}{f' (from {src})' if src else ''}: {err['msg']}")
     return "; ".join(out)
+
+
+def _source_of(key: str, sources: Mapping[str, str]) -> str | None:
+    """The source of an error at dotted ``key``: the one set exactly there, or above it
+    (``sim.start.2`` of ``sim.start``), or below it (``nope`` of ``nope.x``)."""
+    if key in sources:
+        return sources[key]
+    found = [s for k, s in sources.items() if key.startswith(k + ".") or k.startswith(key + ".")]
+    return ", ".join(sorted(set(found))) or None
 
 
 def _set_dotted(data: dict[str, Any], path: list[str], value: Any) -> None:

@@ -161,7 +161,14 @@ def _names(names: set[str]) -> str:
 
 def _read_npz_arrays(p: Path) -> dict[str, NDArray[np.generic]]:
     """Every array of the archive ``p``; MapError when it is not a readable npz."""
-    if p.is_file() and not zipfile.is_zipfile(p):
+    try:
+        with p.open("rb") as f:
+            magic = f.read(6)
+    except OSError as exc:
+        raise MapError(f"{p}: cannot read: {exc.strerror or exc}") from exc
+    if magic.startswith(b"\x93NUMPY"):
+        raise MapError(f"{p}: not an npz archive (a single .npy array; an .npz holds named ones)")
+    if not magic.startswith(b"PK"):
         raise MapError(f"{p}: not an npz archive (an .npz is numpy's zip of named arrays)")
     try:
         loaded = np.load(p, allow_pickle=False)
@@ -380,6 +387,7 @@ SCENARIO_DEFAULTS: Mapping[str, Mapping[str, float]] = MappingProxyType(
 """Each scenario's parameters and defaults (METHOD section 8); all also take ``resolution``."""
 
 _POSITIVE = ("height", "size", "rise", "run", "resolution")
+MIN_SCENARIO_RESOLUTION = 1e-4  # m: a scenario's finest grid (0.1 mm; 5 mm is the default)
 _NON_NEGATIVE = ("distance", "low")
 _SPEC_NAME = re.compile(r"[a-z_][a-z0-9_]*\Z")
 
@@ -410,6 +418,10 @@ def _check_params(name: str, params: Mapping[str, float]) -> None:
             raise MapError(f"{name}: {key} must be a finite number, got {value!r}")
         if key in _POSITIVE and value <= 0:
             raise MapError(f"{name}: {key} must be > 0, got {value:g}")
+        if key == "resolution" and value < MIN_SCENARIO_RESOLUTION:
+            raise MapError(
+                f"{name}: resolution {value:g} m is finer than {MIN_SCENARIO_RESOLUTION:g} m"
+            )
         if key in _NON_NEGATIVE and value < 0:
             raise MapError(f"{name}: {key} must be >= 0, got {value:g}")
         if key == "steps" and (value < 1 or value != int(value)):
@@ -586,7 +598,10 @@ def _path_like(spec: str) -> bool:
     seps = {os.sep, "/"} | ({os.altsep} if os.altsep else set())
     if any(s in spec for s in seps) or spec.lower().endswith((".npz", ".png")):
         return True
-    return "." in spec and ":" not in spec and Path(spec).is_file()
+    try:
+        return "." in spec and ":" not in spec and Path(spec).is_file()
+    except OSError:  # a name too long for a path: not one
+        return False
 
 
 def load_map(
@@ -595,7 +610,8 @@ def load_map(
     """The map named by the CLI's MAP argument.
 
     An existing ``.npz`` file -> :func:`load_npz`; an existing ``.png`` -> :func:`load_authors_png`;
-    another path-like string (with a path separator, or ending in .npz/.png) -> MapError;
+    another path-like string (with a path separator, ending in .npz/.png, or an existing file
+    whose name has a suffix) -> MapError;
     anything else is a scenario spec, generated over the extent of ``start`` and ``goal``.
     ``source`` is the path as given, or the normalised scenario spec.
     """

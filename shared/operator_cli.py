@@ -126,12 +126,14 @@ class LiveLine:
         self._last_t = -math.inf
         self._last_state: str | None = None
         self._open = False
+        self._text = ""
+        self._cut = False
 
     def show(self, text: str) -> None:
         if self.tty:
             width = max(20, shutil.get_terminal_size().columns - 1)
             self.out.write("\r" + text[:width].ljust(width))
-            self._open = True
+            self._open, self._text, self._cut = True, text, len(text) > width
         else:
             now = time.monotonic()
             state = text.split(" ", 1)[0]
@@ -142,9 +144,10 @@ class LiveLine:
         self.out.flush()
 
     def end(self) -> None:
-        """End the line (on a terminal: move below it)."""
+        """End the line (on a terminal: move below it, the last line written in full when
+        it was cut: a stop's reason is at its end)."""
         if self._open:
-            self.out.write("\n")
+            self.out.write(("\r" + self._text if self._cut else "") + "\n")
             self.out.flush()
             self._open = False
 
@@ -172,10 +175,7 @@ def watch_run(
             if live:
                 line.show(status_line(st))
             if st.state in ("done", "stopped"):
-                if live and not line.tty:
-                    line.period = 0.0
-                    line.show(status_line(st))  # the last state, always
-                break
+                break  # a new state: shown above, in full by line.end()
     finally:
         w.close()
         line.end()

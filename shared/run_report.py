@@ -511,6 +511,7 @@ def _num(v: float | np.floating[Any] | None) -> float | None:
 
 
 def _extreme(a: FloatArray, pick: Any) -> float | None:
+    """``pick`` (np.min or np.max) of the finite values of ``a``; None when there are none."""
     a = a[np.isfinite(a)]
     return float(pick(a)) if a.size else None
 
@@ -535,10 +536,12 @@ def _attitude_error_over_warn(a: RunAnalysis) -> BoolArray:
 
 def _time_where(t: FloatArray, flag: BoolArray) -> float:
     """The time (s) ``flag`` (n,) held over the samples at times ``t`` (n,): each flagged
-    sample counts until the next sample (the last one, zero)."""
+    sample counts until the next sample (the last one, zero), for at most three median
+    periods (a gap in the samples, the tracking lost, is not counted)."""
     if t.size < 2:
         return 0.0
     dt = np.diff(t)
+    dt = np.minimum(dt, 3.0 * float(np.median(dt)))
     return float(dt[flag[:-1]].sum())
 
 
@@ -552,8 +555,10 @@ def attitude_warnings(summary: Mapping[str, Any], robot: RobotModel) -> list[str
             f"{summary['attitude_outside_limits_s']:.2f} s (pitch "
             f"{math.degrees(summary['min_pitch']):.1f} to {math.degrees(summary['max_pitch']):.1f}"
             f" deg against {math.degrees(lim.pitch_min):.0f} to {math.degrees(lim.pitch_max):.0f};"
-            f" |roll| up to {math.degrees(summary['max_abs_roll']):.1f} deg against "
-            f"{math.degrees(max(-lim.roll_min, lim.roll_max)):.0f}): see orientation.png"
+            f" roll {math.degrees(summary['min_roll']):.1f} to "
+            f"{math.degrees(summary['max_roll']):.1f} deg against "
+            f"{math.degrees(lim.roll_min):.0f} to {math.degrees(lim.roll_max):.0f}):"
+            " see orientation.png"
         )
     if summary.get("attitude_error_over_warn_s"):
         out.append(
@@ -673,9 +678,10 @@ def run_summary(
         "rms_roll_error": _rms(a.roll_error),
         "rms_yaw_error": _rms(a.yaw_error),
         "max_flipper_lag": _max_abs(a.flipper_lag.reshape(-1)),
-        "min_pitch": _extreme(a.pitch, min),
-        "max_pitch": _extreme(a.pitch, max),
-        "max_abs_roll": _max_abs(a.roll),
+        "min_pitch": _extreme(a.pitch, np.min),
+        "max_pitch": _extreme(a.pitch, np.max),
+        "min_roll": _extreme(a.roll, np.min),
+        "max_roll": _extreme(a.roll, np.max),
         "attitude_outside_limits_s": _time_where(a.pose_t, _outside_limits(a, robot)),
         "attitude_error_over_warn_s": _time_where(a.pose_t, _attitude_error_over_warn(a)),
         "poses": a.poses_received,

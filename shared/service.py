@@ -363,7 +363,8 @@ def run_service(
         log.error("%s", exc)
         return EXIT_RUNTIME
     code = EXIT_OK
-    # serving from ctx.ready(); a pause is worth a warning on the control path only
+    # serving from ctx.ready(); a pause is worth a warning on the control path only (the
+    # services [scheduling] realtime_services names: those a pose goes through)
     control_path = name in sched.realtime_services
     gc_log = GcPauseLog(log, serving=False, level=logging.WARNING if control_path else logging.INFO)
     gc_log.install()
@@ -392,7 +393,7 @@ def run_service(
     finally:
         gc_log.remove()
         session.close()
-        log.info("stopped (longest garbage collection %.1f ms)", gc_log.longest * 1e3)
+        log.info("stopped (longest garbage collection while serving %.1f ms)", gc_log.longest * 1e3)
     return code
 
 

@@ -222,6 +222,10 @@ BAD_INPUT: dict[str, tuple[Callable[[Path], list[str]], tuple[str, ...]]] = {
     ),
     "scenario resolution absurdly fine": (
         _case_args("flat:resolution=1e-9"),
+        ("resolution", "finer than 0.0001 m"),
+    ),
+    "scenario grid too large": (  # checked before the grid is made
+        _case_args("flat:resolution=0.0001"),
         ("too large", "coarser resolution"),
     ),
     "config unknown field": (_case_config("beam_widht = 3\n"), ("config", "beam_widht")),

@@ -15,6 +15,8 @@ from shared.deployment import DeploymentError, load_deployment
 from shared.messages import SimClockTick
 from shared.service import LatestValue, SampleQueue
 
+WAKE = 0.05  # s: a wake-up's own lateness on a loaded VM (not a missed tick)
+
 
 def _sample(data: bytes) -> SimpleNamespace:
     return SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: data))
@@ -200,7 +202,7 @@ def test_the_pacer_ticks_on_its_period_and_does_not_make_up_for_late_ticks() -> 
     assert late is not None and late >= 0.035
     pacer.rebase()
     t1 = time.monotonic()
-    assert pacer.next(stop) == 0.0 and time.monotonic() - t1 >= 0.009
+    assert pacer.next(stop) < WAKE and time.monotonic() - t1 >= 0.009
     pacer.set_period(0.001)
     t2 = time.monotonic()
     for _ in range(10):
@@ -213,7 +215,7 @@ def test_the_pacer_ticks_on_its_period_and_does_not_make_up_for_late_ticks() -> 
     pacer.set_period(0.2)
     pacer.due_by_now()  # the next tick still a period away: it stays so
     t3 = time.monotonic()
-    assert pacer.next(stop) == 0.0 and time.monotonic() - t3 >= 0.15
+    assert pacer.next(stop) < WAKE and time.monotonic() - t3 >= 0.15
     stop.set()
     pacer.set_period(10.0)
     assert pacer.next(stop) is None
@@ -224,13 +226,14 @@ def test_the_pacer_wakes_a_lead_before_the_tick_and_waits_for_it() -> None:
     from services.sim.main import Pacer
 
     stop = threading.Event()
-    pacer = Pacer(0.05)
+    pacer = Pacer(0.2)
     t0 = time.monotonic()
-    assert pacer.next(stop, lead=0.03) == 0.0
+    assert pacer.next(stop, lead=0.1) == 0.0  # within the lead: the tick is not late
     woke = time.monotonic()
-    assert woke < pacer.due() and woke - t0 >= 0.019  # 20 ms in, before the 50 ms tick
+    assert woke < pacer.due() and woke - t0 >= 0.099  # 100 ms in, before the 200 ms tick
     assert pacer.wait_due(stop) and time.monotonic() >= pacer.due()
-    assert pacer.next(stop, lead=0.0) == 0.0 and time.monotonic() >= pacer.due()  # tick 2
+    late = pacer.next(stop, lead=0.0)  # tick 2: its own wake-up's lateness, no more
+    assert late is not None and late < WAKE and time.monotonic() >= pacer.due()
     stop.set()
     assert pacer.next(stop, lead=0.01) is None
     assert pacer.wait_due(stop) is False  # tick 3 not due yet, and stopped

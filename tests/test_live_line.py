@@ -28,7 +28,19 @@ def test_on_a_terminal_the_line_is_rewritten_within_its_width(
     parts = out.getvalue().split("\r")
     assert parts[0] == ""
     assert parts[1] == ("following " + "x" * 100)[:40]  # never wraps: width - 1
-    assert parts[2] == "done".ljust(40) + "\n"
+    assert parts[2] == "done".ljust(40) + "\n"  # not cut: nothing more
+
+
+def test_on_a_terminal_a_cut_last_line_is_written_in_full_at_the_end(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr("shutil.get_terminal_size", lambda *a, **k: os.terminal_size((41, 24)))
+    out = _Terminal()
+    line = LiveLine(out)
+    stopped = "stopped   target 3/40 " + "y" * 40 + " | pose_stale: no pose for 60 ms"
+    line.show(stopped)
+    line.end()
+    assert out.getvalue().endswith("\r" + stopped + "\n")  # the reason is seen
 
 
 def test_elsewhere_whole_lines_at_most_one_a_period_and_on_each_new_state() -> None:

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
+import pytest
 
 from services.sim.main import Mocap
 from shared.pose import matrix_from_quaternion
@@ -47,3 +50,52 @@ def test_no_noise_is_exact() -> None:
     p = m.due(0.0)[0]
     assert p.position == (1.0, 2.0, 3.0) and not p.valid
     assert np.allclose(p.orientation, q)
+
+
+@pytest.mark.parametrize("latency_ticks", [0, 2])
+def test_the_clock_sends_on_its_ticks_frames_held_back_by_whole_ticks(latency_ticks: int) -> None:
+    """``_publish_on_ticks`` with fake publishers: a joint state on every tick, and the mocap
+    frame of each tick sent ``latency_ticks`` ticks later; the sends keep the period."""
+    import threading
+    import time
+    from types import SimpleNamespace
+
+    from services.sim.main import Mocap, _publish_on_ticks
+
+    dt = 0.05
+    sent: dict[str, list[float]] = {"mocap": [], "joints": []}
+
+    class Pub:
+        def __init__(self, name: str) -> None:
+            self.name = name
+
+        def put(self, data: bytes) -> None:
+            sent[self.name].append(time.monotonic())
+
+    state = SimpleNamespace(
+        lock=threading.Lock(),
+        position=np.array([0.0, 0.0, 0.1]),
+        quat=np.array([0.0, 0.0, 0.0, 1.0]),
+        lost=False,
+        tracks=np.zeros(2),
+        flippers=np.zeros(4),
+        sim_time=0.0,
+    )
+    ctx = SimpleNamespace(stop=threading.Event(), log=logging.getLogger("test.sim.clock"))
+    mocap = Mocap(0.0, 0.0, latency_ticks * dt, seed=0)
+    t = threading.Thread(
+        target=_publish_on_ticks,
+        args=(ctx, state, mocap, Pub("mocap"), Pub("joints"), dt),
+        daemon=True,
+    )
+    t.start()
+    time.sleep(12.5 * dt)
+    ctx.stop.set()
+    t.join(2.0)
+    joints, frames = sent["joints"], sent["mocap"]
+    assert len(joints) >= 10
+    # every tick's frame, latency_ticks ticks later, on the same ticks as the joint states
+    assert len(frames) in (len(joints) - latency_ticks, len(joints) - latency_ticks + 1)
+    if latency_ticks:
+        assert frames[0] >= joints[latency_ticks] - 1e-3
+    assert np.median(np.diff(joints)) == pytest.approx(dt, abs=0.005)

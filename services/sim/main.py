@@ -4,8 +4,9 @@ Two threads:
 
 - the clock, every ``1 / rate`` s (100 Hz): publishes ``sim/mocap`` (the rigid body's pose,
   with optional noise and latency; ``source_stamp`` is the world's time) and
-  ``sim/joints/state`` (what the motors measure) from the world's latest state, so both
-  streams keep the clock's period whatever a world step costs;
+  ``sim/joints/state`` (what the motors measure), both made from the world's latest state
+  ``FRAME_LEAD`` (2 ms) before each tick and sent on it, so both streams keep the clock's
+  period whatever a world step or the clock thread's own work costs;
 - the world, stepped as often (by the real time elapsed, at most ``MAX_STEP`` at once): takes
   the latest ``sim/joints/command`` from the servo driver's ``sim`` backend (none, or none for
   ``[sim] motor_watchdog``, 100 ms: zero track speed, flippers held), integrates the track
@@ -274,13 +275,14 @@ class Pacer:
             self.rebase()
 
     def next(self, stop: threading.Event, lead: float = 0.0) -> float | None:
-        """Wait for the next tick, or until ``lead`` s before it; how late that is (s,
-        >= 0), or None once ``stop`` is set."""
+        """Wait for the next tick, or until ``lead`` s before it; how late the tick itself
+        is then (s, >= 0: waking within the lead is not late), or None once ``stop`` is
+        set."""
         self.k += 1
         wait = self.due() - lead - time.monotonic()
-        if wait > 0:
-            return None if stop.wait(wait) else 0.0
-        return -wait
+        if wait > 0 and stop.wait(wait):
+            return None
+        return max(0.0, time.monotonic() - self.due())
 
     def due(self) -> float:
         """When the current tick (the k-th) is due (s, monotonic)."""
@@ -303,11 +305,14 @@ def _publish_on_ticks(
 ) -> None:
     """Every ``dt`` s on the clock: the mocap frame and the joint state, whatever a world step
     costs (the world is stepped on another thread; a slow step delays the world, not the
-    streams). Each tick's messages are made ``FRAME_LEAD`` s before it (the frame captured
-    then) and sent on it, so their period is the clock's, not the clock thread's work."""
+    streams). Each tick's messages are made ``FRAME_LEAD`` s before it (at most half a
+    period; the frame captured then) and sent on it, so their period is the clock's, not
+    the clock thread's work. ``[sim] mocap_latency`` holds a frame back by whole ticks: it
+    is sent on the first tick at least that long after its own."""
     pacer = Pacer(dt)
+    lead = min(FRAME_LEAD, 0.5 * dt)
     while not ctx.stop.is_set():
-        late = pacer.next(ctx.stop, lead=FRAME_LEAD)
+        late = pacer.next(ctx.stop, lead=lead)
         if late is None:
             return
         if late > LATE_WARN_PERIODS * dt:
@@ -322,12 +327,14 @@ def _publish_on_ticks(
             )
             if resync:
                 pacer.rebase()
-        now = time.monotonic()
         with state.lock:
             position, quat, lost = state.position, state.quat, state.lost
             tracks, fl, sim_time = state.tracks, state.flippers, state.sim_time
-        mocap.observe(now, sim_time, position, quat, valid=not lost)
-        frames = mocap.due(max(now, pacer.due()))
+        # queued and released on the schedule, not the wake-up: a late wake-up delays a
+        # frame by no more than it is late
+        tick = pacer.due()
+        mocap.observe(tick, sim_time, position, quat, valid=not lost)
+        frames = mocap.due(tick)
         wire = [encode(pose) for pose in frames]
         joints = encode(_joints_message(tracks, fl))
         if not pacer.wait_due(ctx.stop):
