@@ -127,6 +127,9 @@ def main() -> int:
             ],
             stdout=subprocess.PIPE,
             text=True,
+            # not this observer's SCHED_FIFO while it imports (that starved the world's
+            # physics thread, holding the GIL its clock thread needs): it takes it after
+            preexec_fn=lambda: os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0)),
         )
 
         def done() -> bool:
