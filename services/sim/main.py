@@ -55,7 +55,7 @@ from shared.service import LatestValue, ServiceContext, log_limited, main_of
 
 log = logging.getLogger("flipper.sim")
 
-SWITCH_INTERVAL = 0.0005  # s: Python's thread switch interval in the world (default 5 ms)
+SWITCH_INTERVAL = 0.0001  # s: Python's thread switch interval in the world (default 5 ms)
 MAX_STEP = 0.05  # s: the most world time one step integrates (a slower step lags real time)
 FRAME_LEAD = 0.002  # s: the clock thread makes a tick's messages this long before sending them
 LATE_WARN_PERIODS = 2  # clock periods late: logged (evidence for a pose gap downstream)
