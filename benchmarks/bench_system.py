@@ -110,10 +110,8 @@ def main() -> int:
         commands = Collector(st.session, k.servo_command)
         joints = Collector(st.session, k.sim_joints_command)
         mocaps = Collector(st.session, k.sim_mocap)
-        run_id = _execute(st, status, args.length)
-        t_follow = time.monotonic()
         # the floor: a thread that only wakes every 10 ms, beside the system, at the control
-        # path's priority
+        # path's priority; started before the run so that its start-up disturbs nothing
         timer = subprocess.Popen(
             [
                 sys.executable,
@@ -131,6 +129,8 @@ def main() -> int:
             # physics thread, holding the GIL its clock thread needs): it takes it after
             preexec_fn=lambda: os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0)),
         )
+        run_id = _execute(st, status, args.length)
+        t_follow = time.monotonic()
 
         def done() -> bool:
             s = _status(status)
