@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 
 import msgpack
 import pytest
@@ -58,12 +57,18 @@ def test_a_session_drops_a_message_over_its_limit_and_goes_on() -> None:
         pub_s = open_session(zenoh_config(cfg), "publisher")
         got: list[int] = []
         sub = sub_s.declare_subscriber("t/size", lambda s: got.append(len(s.payload.to_bytes())))
-        time.sleep(0.3)  # the subscription reaches the router
         try:
+
+            def routed() -> bool:
+                pub_s.put("t/size", b"ping")  # 4 bytes: the probes, ignored below
+                return 4 in got
+
+            # the subscription has reached the router (no fixed sleep: a loaded machine)
+            wait_for(routed, 10, "the subscription's route", period=0.05)
             pub_s.put("t/size", b"\0" * (2 * MIB))
             pub_s.put("t/size", b"small")
             wait_for(lambda: 5 in got, 5, "the small message after the big one")
-            assert got == [5], got
+            assert [n for n in got if n != 4] == [5], got
         finally:
             sub.undeclare()
             pub_s.close()
