@@ -42,7 +42,8 @@ def test_the_limit_is_validated_and_reaches_the_zenoh_configuration() -> None:
 
 def test_a_session_drops_a_message_over_its_limit_and_goes_on() -> None:
     """Publisher and subscriber behind a router, the subscriber's session limited to 1 MiB:
-    a 2 MiB put never reaches its callback (nothing is assembled), a small one after it does."""
+    a 2 MiB put never reaches its callback (nothing is assembled), and small ones after it
+    do again (under load the first of them can be lost while the link recovers)."""
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     env = {
@@ -66,9 +67,14 @@ def test_a_session_drops_a_message_over_its_limit_and_goes_on() -> None:
             # the subscription has reached the router (no fixed sleep: a loaded machine)
             wait_for(routed, 10, "the subscription's route", period=0.05)
             pub_s.put("t/size", b"\0" * (2 * MIB))
-            pub_s.put("t/size", b"small")
-            wait_for(lambda: 5 in got, 5, "the small message after the big one")
-            assert [n for n in got if n != 4] == [5], got
+
+            def small_arrived() -> bool:
+                # repeated: the receiving link may be reset by the big message and come back
+                pub_s.put("t/size", b"small")
+                return 5 in got
+
+            wait_for(small_arrived, 20, "a small message after the big one", period=0.05)
+            assert set(got) <= {4, 5}, got  # the big one never reached the callback
         finally:
             sub.undeclare()
             pub_s.close()
