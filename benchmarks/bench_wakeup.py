@@ -34,31 +34,15 @@ from services.follower.control import (  # noqa: E402
 )
 from shared.codec import decode, encode  # noqa: E402
 from shared.deployment import FollowerConfig  # noqa: E402
-from shared.inflation import inflate_map  # noqa: E402
-from shared.maps import load_map  # noqa: E402
 from shared.messages import Pose, ServoCommand  # noqa: E402
-from shared.plan_io import plan_to_dict  # noqa: E402
-from shared.planner import Planner  # noqa: E402
-from shared.planner_config import PlannerConfig  # noqa: E402
 from shared.pose import base_from_rigid_body, rigid_body_pose  # noqa: E402
 from shared.robot import RobotModel  # noqa: E402
+from tests.test_lockstep import _plan as plan_of  # noqa: E402
 
 
-def _plan(robot: RobotModel) -> FollowPlan:
-    emap = load_map("flat", (0.0, 0.0), (1.0, 0.0))
-    inflated = inflate_map(emap, robot.geometry.wheel_radius)
-    cfg = PlannerConfig()
-    res = Planner(inflated, robot, cfg).plan((0.0, 0.0), (1.0, 0.0))
-    doc = plan_to_dict(
-        res,
-        emap=emap,
-        inflated=inflated,
-        robot=robot,
-        start=(0.0, 0.0),
-        goal=(1.0, 0.0),
-        step=cfg.step,
-        cfg=cfg,
-    )
+def _plan() -> FollowPlan:
+    """The follower's plan of a 1 m run on the flat map."""
+    doc, _ = plan_of("flat", 1.0)
     return follow_plan_from_doc(doc)
 
 
@@ -79,7 +63,7 @@ def main() -> int:
     ap.add_argument("--sleep", type=float, default=0.01, help="s between the calls")
     args = ap.parse_args()
     robot = RobotModel()
-    plan = _plan(robot)
+    plan = _plan()
     q0 = plan.configurations[0]
     pos, quat = rigid_body_pose(q0[:3], q0[3], q0[4], q0[5], robot)
     wire = encode(Pose(position=tuple(pos), orientation=tuple(quat), source_stamp=1.0))

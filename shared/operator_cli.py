@@ -125,15 +125,14 @@ class LiveLine:
         self.period = period
         self._last_t = -math.inf
         self._last_state: str | None = None
-        self._open = False
-        self._text = ""
+        self._text: str | None = None  # on a terminal: the line being shown
         self._cut = False
 
     def show(self, text: str) -> None:
         if self.tty:
             width = max(20, shutil.get_terminal_size().columns - 1)
             self.out.write("\r" + text[:width].ljust(width))
-            self._open, self._text, self._cut = True, text, len(text) > width
+            self._text, self._cut = text, len(text) > width
         else:
             now = time.monotonic()
             state = text.split(" ", 1)[0]
@@ -146,10 +145,10 @@ class LiveLine:
     def end(self) -> None:
         """End the line (on a terminal: move below it, the last line written in full when
         it was cut: a stop's reason is at its end)."""
-        if self._open:
+        if self._text is not None:
             self.out.write(("\r" + self._text if self._cut else "") + "\n")
             self.out.flush()
-            self._open = False
+            self._text = None
 
 
 def watch_run(
