@@ -837,6 +837,10 @@ def roll_first_contact_kernel(
                         y_top = n0 + top * nz
                         if prune and _below_angle(y_top, vt, tan_best):
                             continue  # atan2(y_top, vt) < best: it cannot raise the maximum
+                        if prune and y_top <= 0.0 and best >= 0.0:
+                            # atan2(y_top, vt) <= 0 <= best < up (a finite best is below up):
+                            # no change; on level ground every sub-sample ties here at 0
+                            continue
                         e_hi = np.arctan2(y_top, vt)
                         if e_hi >= up:
                             e_lo = np.arctan2(n0 + bottom * nz, vt)
