@@ -30,6 +30,7 @@ from services.follower.control import (
     Command,
     FollowerState,
     FollowPlan,
+    PathLine,
     PoseSample,
     ServoSample,
     StepOutput,
@@ -335,6 +336,44 @@ def test_lateral_offset_sign_and_extension() -> None:
     assert lateral_offset(path, [-0.2, 0.01], 0.0) == pytest.approx(0.01)  # before the start
     assert lateral_offset(path, [3.0, 1.0], 0.0) == pytest.approx(-math.sqrt(0.5))  # past the end
     assert lateral_offset(path[:1], [5.0, 0.04], 0.0) == pytest.approx(0.04)
+
+
+def _lateral_reference(path: list[tuple[float, float]], p: tuple[float, float]) -> float:
+    """Plain-float reference of ``lateral_offset``: the nearest point over every segment
+    (repeated points dropped; the first extended backwards, the last forwards), its sign from
+    the segment's cross product."""
+    pts = [path[0]] + [b for a, b in zip(path, path[1:], strict=False) if b != a]
+    best, sign = math.inf, 0.0
+    for k, (a, b) in enumerate(zip(pts, pts[1:], strict=False)):
+        sx, sy = b[0] - a[0], b[1] - a[1]
+        rx, ry = p[0] - a[0], p[1] - a[1]
+        t = (rx * sx + ry * sy) / (sx * sx + sy * sy)
+        if k > 0:
+            t = max(t, 0.0)
+        if k < len(pts) - 2:
+            t = min(t, 1.0)
+        dist = math.hypot(rx - t * sx, ry - t * sy)
+        if dist < best:
+            best, cross = dist, sx * ry - sy * rx
+            sign = 0.0 if cross == 0.0 else math.copysign(1.0, cross)
+    return sign * best
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_path_line_offset_equals_reference(seed: int) -> None:
+    """``PathLine`` (what ``FollowPlan.line`` holds for the loop) against a plain-float
+    nearest-segment search, on seeded random polylines with repeated points."""
+    rng = np.random.default_rng(300 + seed)
+    m = int(rng.integers(2, 40))
+    steps = np.cumsum(rng.normal(0.0, 0.05, (m, 2)) + [0.03, 0.0], axis=0)
+    # consecutive repeats (a robot pitching or turning on the spot), first and last included
+    path = steps[np.sort(np.concatenate([np.arange(m), rng.integers(0, m, m // 2 + 1)]))]
+    assert np.unique(path, axis=0).shape[0] >= 2
+    line = PathLine.of(path, 0.3)
+    for p in rng.uniform(path.min(0) - 0.1, path.max(0) + 0.1, (60, 2)):
+        want = _lateral_reference([tuple(x) for x in path], (float(p[0]), float(p[1])))
+        assert line.offset(p) == pytest.approx(want, abs=1e-12)
+        assert lateral_offset(path, p, 0.3) == line.offset(p)
 
 
 # --------------------------------------------------------------------------------------------

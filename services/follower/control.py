@@ -63,6 +63,7 @@ __all__ = [
     "Command",
     "FollowPlan",
     "FollowerState",
+    "PathLine",
     "PoseSample",
     "ServoSample",
     "StepOutput",
@@ -173,6 +174,9 @@ class FollowPlan:
     s: FloatArray
     start: FloatArray
     robot: RobotModel | None = None
+    line: PathLine = field(init=False, repr=False, compare=False)
+    #: (M, 4) flipper angles alpha_l, alpha_r, beta_l, beta_r (rad), read-only
+    flippers: FloatArray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         q = np.array(self.configurations, dtype=np.float64)
@@ -192,6 +196,10 @@ class FollowPlan:
         object.__setattr__(self, "s", s)
         object.__setattr__(self, "start", start)
         object.__setattr__(self, "heading", float(self.heading))
+        object.__setattr__(self, "line", PathLine.of(q[:, OX : OY + 1], self.heading))
+        flippers = q[:, list(FLIPPERS)]
+        flippers.setflags(write=False)
+        object.__setattr__(self, "flippers", flippers)
 
     @property
     def size(self) -> int:
@@ -207,11 +215,6 @@ class FollowPlan:
     def path_xy(self) -> FloatArray:
         """(M, 2) the configurations' O = S_middle,2 in the world's x, y (m)."""
         return self.configurations[:, OX : OY + 1]
-
-    @property
-    def flippers(self) -> FloatArray:
-        """(M, 4) flipper angles alpha_l, alpha_r, beta_l, beta_r (rad)."""
-        return self.configurations[:, list(FLIPPERS)]
 
 
 def follow_plan_from_doc(doc: Mapping[str, Any]) -> FollowPlan:
@@ -425,7 +428,8 @@ def progress(plan: FollowPlan, state: FollowerState) -> float:
 def rate_limit(previous: ArrayLike, target: ArrayLike, max_delta: float) -> FloatArray:
     """``previous`` moved toward ``target`` by at most ``max_delta`` per entry (same shape)."""
     p = np.asarray(previous, dtype=np.float64)
-    d = np.clip(np.asarray(target, dtype=np.float64) - p, -max_delta, max_delta)
+    # np.minimum(np.maximum(...)) is np.clip without its wrapper's cost (a control-loop call)
+    d = np.minimum(np.maximum(np.asarray(target, dtype=np.float64) - p, -max_delta), max_delta)
     return p + d
 
 
@@ -466,35 +470,66 @@ def progress_point(
     return np.asarray(pose.origin - rolled * x_b, dtype=np.float64)
 
 
+@dataclass(frozen=True)
+class PathLine:
+    """The polyline of a path's O positions, made ready for :meth:`offset` once per plan.
+
+    ``a`` (K, 2) the segments' starts, ``seg`` (K, 2) their vectors, ``seg2`` (K,) their
+    squared lengths, ``lo``/``hi`` (K,) the clip of each segment's parameter (the first
+    segment extended backwards, the last forwards); K = 0 when the path is one point (or all
+    coincident): then the line through ``a0`` (2,) along ``direction`` (2,).
+    """
+
+    a: FloatArray
+    seg: FloatArray
+    seg2: FloatArray
+    lo: FloatArray
+    hi: FloatArray
+    a0: FloatArray
+    direction: FloatArray
+
+    @staticmethod
+    def of(path_xy: ArrayLike, heading: float) -> PathLine:
+        """The line of ``path_xy`` (M >= 1, 2); consecutive repeated points are dropped."""
+        path = np.asarray(path_xy, dtype=np.float64).reshape(-1, 2)
+        if path.shape[0] > 1:
+            keep = np.concatenate([[True], np.any(np.diff(path, axis=0) != 0.0, axis=1)])
+            path = path[keep]
+        direction = np.array([math.cos(heading), math.sin(heading)])
+        a, seg = path[:-1], np.diff(path, axis=0)
+        lo = np.zeros(a.shape[0])
+        hi = np.ones(a.shape[0])
+        if a.shape[0]:
+            lo[0], hi[-1] = -np.inf, np.inf
+        return PathLine(a, seg, np.einsum("ij,ij->i", seg, seg), lo, hi, path[0].copy(), direction)
+
+    def offset(self, point: ArrayLike) -> float:
+        """Signed distance (m) of ``point`` (2,) from the line, > 0 to the left of travel."""
+        p = np.asarray(point, dtype=np.float64).reshape(2)
+        if self.a.shape[0] == 0:
+            d = self.direction
+            r = p - self.a0
+            return float(d[0] * r[1] - d[1] * r[0])
+        rel = p - self.a
+        seg = self.seg
+        # np.minimum(np.maximum(...)) is np.clip without its wrapper's cost (a control-loop call)
+        t = np.minimum(np.maximum(np.einsum("ij,ij->i", rel, seg) / self.seg2, self.lo), self.hi)
+        diff = rel - t[:, None] * seg
+        dist = np.hypot(diff[:, 0], diff[:, 1])
+        k = int(np.argmin(dist))
+        cross = seg[k, 0] * rel[k, 1] - seg[k, 1] * rel[k, 0]
+        return float(math.copysign(dist[k], cross)) if cross != 0.0 else 0.0
+
+
 def lateral_offset(path_xy: ArrayLike, point: ArrayLike, heading: float) -> float:
     """Signed distance (m) of ``point`` (2,) from the polyline ``path_xy`` (M, 2), > 0 to the
     left of the direction of travel.
 
     The first segment is extended backwards and the last forwards (a lateral distance also just
     before the start and past the end); a path of one point (or all coincident) is the line
-    through it along ``heading``.
+    through it along ``heading``. (:class:`PathLine` keeps the polyline ready for many points.)
     """
-    path = np.asarray(path_xy, dtype=np.float64).reshape(-1, 2)
-    p = np.asarray(point, dtype=np.float64).reshape(2)
-    if path.shape[0] > 1:
-        keep = np.concatenate([[True], np.any(np.diff(path, axis=0) != 0.0, axis=1)])
-        path = path[keep]
-    if path.shape[0] < 2:
-        d = np.array([math.cos(heading), math.sin(heading)])
-        r = p - path[0]
-        return float(d[0] * r[1] - d[1] * r[0])
-    a, seg = path[:-1], np.diff(path, axis=0)
-    rel = p - a
-    t = np.einsum("ij,ij->i", rel, seg) / np.einsum("ij,ij->i", seg, seg)
-    lo = np.zeros_like(t)
-    hi = np.ones_like(t)
-    lo[0], hi[-1] = -np.inf, np.inf
-    t = np.clip(t, lo, hi)
-    diff = rel - t[:, None] * seg
-    dist = np.hypot(diff[:, 0], diff[:, 1])
-    k = int(np.argmin(dist))
-    cross = seg[k, 0] * rel[k, 1] - seg[k, 1] * rel[k, 0]
-    return float(math.copysign(dist[k], cross)) if cross != 0.0 else 0.0
+    return PathLine.of(path_xy, heading).offset(point)
 
 
 def check_start(
@@ -715,15 +750,25 @@ def control_step(
 
     reason, hold_measured, frozen, lag_time = _common_checks(state, pose, servo, cfg, dt)
     measured = np.asarray(servo.flippers, dtype=np.float64)
-    if state.command_flippers is None and measured.shape == (4,) and np.all(np.isfinite(measured)):
-        state = replace(state, command_flippers=measured.copy())
-    base = replace(state, last_pose=pose, last_t=pose.t, frozen_time=frozen, lag_time=lag_time)
+    # what every outcome of this step keeps (one dataclass replace per step: it is not cheap)
+    step: dict[str, Any] = {
+        "last_pose": pose,
+        "last_t": pose.t,
+        "frozen_time": frozen,
+        "lag_time": lag_time,
+    }
+    previous = state.command_flippers
+    if previous is None and measured.shape == (4,) and np.all(np.isfinite(measured)):
+        previous = measured.copy()
+        step["command_flippers"] = previous
     if reason is not None:
-        return _stopped(base, reason, measured if hold_measured else None)
-    previous = state.command_flippers if state.command_flippers is not None else measured
+        return _stopped(replace(state, **step), reason, measured if hold_measured else None)
+    if previous is None:
+        previous = measured
     max_delta = cfg.flipper_rate * dt
 
     if state.phase == PREPARING:
+        base = replace(state, **step)
         target = plan.flippers[0]
         cmd = rate_limit(previous, target, max_delta)
         ready = bool(
@@ -755,11 +800,11 @@ def control_step(
     pitch_ref = pose.pitch if state.pitch_ref is None else state.pitch_ref
     point = progress_point(pose, robot, pitch_ref, cfg.pitch_compensation)
     along = float((point[:2] - plan.start) @ plan.direction)
-    lateral = lateral_offset(plan.path_xy, pose.origin[:2], plan.heading)
-    base = replace(base, pitch_ref=pitch_ref, along=along, lateral=lateral)
+    lateral = plan.line.offset(pose.origin[:2])
+    step.update(pitch_ref=pitch_ref, along=along, lateral=lateral)
     if abs(lateral) > cfg.corridor:
         return _stopped(
-            base,
+            replace(state, **step),
             _reason(
                 STOP_CORRIDOR,
                 f"{_cm(abs(lateral))} to the {'left' if lateral > 0 else 'right'} of the path "
@@ -777,7 +822,8 @@ def control_step(
         index += 1
     if done:
         cmd = rate_limit(previous, plan.flippers[-1], max_delta)
-        new = replace(base, phase=DONE, target_index=index, command_flippers=cmd, tracks=_zeros(2))
+        step.update(phase=DONE, target_index=index, command_flippers=cmd, tracks=_zeros(2))
+        new = replace(state, **step)
         return StepOutput(
             command=hold_command(new), state=new, event=EVENT_DONE, along=along, lateral=lateral
         )
@@ -786,7 +832,8 @@ def control_step(
     yaw_error = float(wrap_angle(target_q[YAW] - correction - pose.yaw))
     tracks = track_speeds(cfg.forward_speed, yaw_error, cfg.yaw_gain, robot)
     cmd = rate_limit(previous, plan.flippers[index], max_delta)
-    new = replace(base, target_index=index, command_flippers=cmd, tracks=tracks)
+    step.update(target_index=index, command_flippers=cmd, tracks=tracks)
+    new = replace(state, **step)
     return StepOutput(
         command=Command(tracks=tracks.copy(), flippers=cmd.copy()),
         state=new,
