@@ -217,6 +217,12 @@ def main() -> int:
         f"plan query overhead p50 {pct(ov, 50):6.2f} ms  p99 {pct(ov, 99):6.2f} ms"
         f"  ({ov.size} queries)   target: <= 5 ms -> {'met' if pct(ov, 50) <= 5 else 'MISSED'}"
     )
+    if ov.size > 2:
+        # the first replies of a session pair set up Zenoh's shared memory (payloads >= 3 KiB)
+        print(
+            f"  first two queries {ov[0]:6.2f} / {ov[1]:6.2f} ms; the others p50"
+            f" {pct(ov[2:], 50):6.2f} ms  p99 {pct(ov[2:], 99):6.2f} ms"
+        )
     print(
         f"follower/stop -> zero track command at the motors: {stop_ms:6.1f} ms"
         f"   target 100 ms -> {'met' if stop_ms <= 100 else 'MISSED'}"

@@ -1,0 +1,102 @@
+"""Why a session's first plan queries are slow: Zenoh's shared memory (prints figures).
+
+A router, a queryable answering every query with ``--size`` bytes (a plan reply is tens of
+kB) and a querier, each its own process on loopback, as the services are. The querier times
+``--queries`` round trips, 50 ms apart, once with the defaults (shared memory on: payloads of
+3 KiB and more go through it, ``../shared/docs/ZENOH.md``) and once with
+``transport/shared_memory/enabled`` false in the router's configuration (in a deployment:
+``[zenoh.extra] "transport.shared_memory.enabled" = false``, which every session takes).
+
+Usage: python benchmarks/bench_first_reply.py [--size 40000] [--queries 8]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import subprocess
+import sys
+import time
+
+import zenoh
+
+KEY = "bench/first_reply"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _conf(role: str, port: int, shm: bool) -> zenoh.Config:
+    c = zenoh.Config()
+    endpoint = json.dumps([f"tcp/127.0.0.1:{port}"])
+    c.insert_json5("mode", json.dumps("router" if role == "router" else "client"))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("listen/endpoints" if role == "router" else "connect/endpoints", endpoint)
+    if role == "router" and not shm:
+        c.insert_json5("transport/shared_memory/enabled", "false")
+    return c
+
+
+def _serve(role: str, port: int, shm: bool, size: int, seconds: float) -> None:
+    with zenoh.open(_conf(role, port, shm)) as session:
+        if role == "queryable":
+            reply = b"x" * size
+
+            def answer(query: zenoh.Query) -> None:
+                query.reply(KEY, reply)
+
+            session.declare_queryable(KEY, answer)
+        time.sleep(seconds)
+
+
+def _round_trips(port: int, queries: int) -> list[float]:
+    with zenoh.open(_conf("querier", port, True)) as session:
+        time.sleep(1.0)  # the queryable's declaration reaches the router
+        out = []
+        for _ in range(queries):
+            t0 = time.perf_counter()
+            replies = list(session.get(KEY, timeout=5.0))
+            out.append(1e3 * (time.perf_counter() - t0))
+            if not replies or replies[0].ok is None:
+                raise RuntimeError("no reply from the queryable")
+            time.sleep(0.05)
+        return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--size", type=int, default=40000, help="reply bytes")
+    ap.add_argument("--queries", type=int, default=8)
+    ap.add_argument("--role", choices=("router", "queryable"), help=argparse.SUPPRESS)
+    ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--no-shm", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    seconds = 3.0 + 0.1 * args.queries
+    if args.role:
+        _serve(args.role, args.port, not args.no_shm, args.size, seconds)
+        return 0
+    print(f"round trips of {args.queries} queries answered with {args.size} bytes (ms)")
+    for shm in (True, False):
+        port = _free_port()
+        procs = []
+        for role in ("router", "queryable"):
+            cmd = [sys.executable, __file__, "--role", role, "--port", str(port)]
+            cmd += ["--size", str(args.size)] + ([] if shm else ["--no-shm"])
+            procs.append(subprocess.Popen(cmd))
+            time.sleep(0.7)
+        try:
+            times = _round_trips(port, args.queries)
+        finally:
+            for p in procs:
+                p.wait(timeout=30)
+        label = "shared memory on (default)" if shm else "shared memory off at the router"
+        print(f"  {label:34s} " + " ".join(f"{t:6.2f}" for t in times))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
