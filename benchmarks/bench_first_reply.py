@@ -1,11 +1,12 @@
 """Why a session's first plan queries are slow: Zenoh's shared memory (prints figures).
 
 A router, a queryable answering every query with ``--size`` bytes (a plan reply is tens of
-kB) and a querier, each its own process on loopback, as the services are. The querier times
-``--queries`` round trips, 50 ms apart, once with the defaults (shared memory on: payloads of
-3 KiB and more go through it, ``../shared/docs/ZENOH.md``) and once with
-``transport/shared_memory/enabled`` false in the router's configuration (in a deployment:
-``[zenoh.extra] "transport.shared_memory.enabled" = false``, which every session takes).
+kB) and a querier, each its own process on loopback, as the services are (fresh processes for
+each run). The querier times ``--queries`` round trips, 50 ms apart, in four runs that
+alternate between ``transport/shared_memory/enabled`` false in the router's configuration (in
+a deployment: ``[zenoh.extra] "transport.shared_memory.enabled" = false``, which every session
+takes) and the defaults (shared memory on: payloads of 3 KiB and more go through it,
+``../shared/docs/ZENOH.md``).
 
 Usage: python benchmarks/bench_first_reply.py [--size 40000] [--queries 8]
 """
@@ -53,7 +54,8 @@ def _serve(role: str, port: int, shm: bool, size: int, seconds: float) -> None:
         time.sleep(seconds)
 
 
-def _round_trips(port: int, queries: int) -> list[float]:
+def _query(port: int, queries: int) -> None:
+    """The querier (its own process, fresh in each mode): prints the round trips (ms)."""
     with zenoh.open(_conf("querier", port, True)) as session:
         time.sleep(1.0)  # the queryable's declaration reaches the router
         out = []
@@ -64,35 +66,42 @@ def _round_trips(port: int, queries: int) -> list[float]:
             if not replies or replies[0].ok is None:
                 raise RuntimeError("no reply from the queryable")
             time.sleep(0.05)
-        return out
+        print(json.dumps(out))
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--size", type=int, default=40000, help="reply bytes")
     ap.add_argument("--queries", type=int, default=8)
-    ap.add_argument("--role", choices=("router", "queryable"), help=argparse.SUPPRESS)
+    ap.add_argument("--role", choices=("router", "queryable", "querier"), help=argparse.SUPPRESS)
     ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--no-shm", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    seconds = 3.0 + 0.1 * args.queries
+    seconds = 5.0 + 0.1 * args.queries  # the router's and queryable's lifetime
+    if args.role == "querier":
+        _query(args.port, args.queries)
+        return 0
     if args.role:
         _serve(args.role, args.port, not args.no_shm, args.size, seconds)
         return 0
     print(f"round trips of {args.queries} queries answered with {args.size} bytes (ms)")
-    for shm in (True, False):
+    for shm in (False, True, False, True):
         port = _free_port()
         procs = []
-        for role in ("router", "queryable"):
+        for role in ("router", "queryable", "querier"):
             cmd = [sys.executable, __file__, "--role", role, "--port", str(port)]
-            cmd += ["--size", str(args.size)] + ([] if shm else ["--no-shm"])
-            procs.append(subprocess.Popen(cmd))
+            cmd += ["--size", str(args.size), "--queries", str(args.queries)]
+            cmd += [] if shm else ["--no-shm"]
+            procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True))
             time.sleep(0.7)
         try:
-            times = _round_trips(port, args.queries)
+            out, _ = procs[-1].communicate(timeout=seconds + 30)
+            if procs[-1].returncode != 0:
+                raise RuntimeError(f"the querier failed (exit {procs[-1].returncode})")
+            times = json.loads(out)
         finally:
             for p in procs:
-                p.wait(timeout=30)
+                p.wait(timeout=seconds + 30)
         label = "shared memory on (default)" if shm else "shared memory off at the router"
         print(f"  {label:34s} " + " ".join(f"{t:6.2f}" for t in times))
     return 0

@@ -81,8 +81,12 @@ def _subscribe(
         done = threading.Event()
 
         def end_when_gone() -> None:
-            # should the publisher die before its end sample, this session sends one to itself
-            publisher.wait()
+            # should the publisher die (or hang) before its end sample, this session sends
+            # one to itself
+            try:
+                publisher.wait(timeout=seconds)
+            except subprocess.TimeoutExpired:
+                publisher.kill()
             if not done.wait(0.5):
                 session.put(KEY, b"")
 
@@ -137,13 +141,12 @@ def main() -> int:
             finally:
                 publisher.wait(timeout=60)
                 router.wait(timeout=60)
-            period = period[period < 5 * PERIOD * 1e3]  # the gap before the first sample
             how = "RingChannel recv" if ring else "LatestValue (the services')"
             print(
                 f"  {how:28s} period p50 {np.percentile(period, 50):6.2f} ms"
                 f" p99 {np.percentile(period, 99):6.2f} ms   latency p50"
                 f" {np.percentile(latency, 50):5.2f} ms p99 {np.percentile(latency, 99):5.2f} ms"
-                f"  ({latency.size} samples)"
+                f"  (max period {period.max():5.1f} ms, {latency.size} samples)"
             )
     return 0
 

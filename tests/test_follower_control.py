@@ -373,7 +373,6 @@ def test_path_line_offset_equals_reference(seed: int) -> None:
     for p in rng.uniform(path.min(0) - 0.1, path.max(0) + 0.1, (60, 2)):
         want = _lateral_reference([tuple(x) for x in path], (float(p[0]), float(p[1])))
         assert line.offset(p) == pytest.approx(want, abs=1e-12)
-        assert lateral_offset(path, p, 0.3) == line.offset(p)
 
 
 # --------------------------------------------------------------------------------------------

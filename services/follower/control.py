@@ -470,7 +470,7 @@ def progress_point(
     return np.asarray(pose.origin - rolled * x_b, dtype=np.float64)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class PathLine:
     """The polyline of a path's O positions, made ready for :meth:`offset` once per plan.
 
@@ -501,7 +501,10 @@ class PathLine:
         hi = np.ones(a.shape[0])
         if a.shape[0]:
             lo[0], hi[-1] = -np.inf, np.inf
-        return PathLine(a, seg, np.einsum("ij,ij->i", seg, seg), lo, hi, path[0].copy(), direction)
+        arrays = (a.copy(), seg, np.einsum("ij,ij->i", seg, seg), lo, hi, path[0].copy())
+        for arr in (*arrays, direction):
+            arr.setflags(write=False)
+        return PathLine(*arrays, direction)
 
     def offset(self, point: ArrayLike) -> float:
         """Signed distance (m) of ``point`` (2,) from the line, > 0 to the left of travel."""
@@ -768,20 +771,21 @@ def control_step(
     max_delta = cfg.flipper_rate * dt
 
     if state.phase == PREPARING:
-        base = replace(state, **step)
         target = plan.flippers[0]
         cmd = rate_limit(previous, target, max_delta)
         ready = bool(
             np.array_equal(cmd, target)
             and np.all(np.abs(measured - target) <= cfg.flipper_ready_tolerance)
         )
-        base = replace(base, command_flippers=cmd, tracks=_zeros(2))
+        step.update(command_flippers=cmd, tracks=_zeros(2))
         if ready:
             refusal = check_start(plan, pose, robot, cfg)
             if refusal is not None:
-                return _stopped(base, refusal)
-            new = replace(base, phase=FOLLOWING, target_index=0, pitch_ref=pose.pitch)
+                return _stopped(replace(state, **step), refusal)
+            step.update(phase=FOLLOWING, target_index=0, pitch_ref=pose.pitch)
+            new = replace(state, **step)
             return StepOutput(command=hold_command(new), state=new, event=EVENT_FOLLOWING)
+        base = replace(state, **step)
         if pose.t - state.started > cfg.prepare_timeout:
             worst = int(np.argmax(np.abs(measured - target)))
             return _stopped(
@@ -828,7 +832,7 @@ def control_step(
             command=hold_command(new), state=new, event=EVENT_DONE, along=along, lateral=lateral
         )
     target_q = plan.configurations[index]
-    correction = float(np.clip(lateral_gain * lateral, -lateral_yaw_max, lateral_yaw_max))
+    correction = min(max(lateral_gain * lateral, -lateral_yaw_max), lateral_yaw_max)
     yaw_error = float(wrap_angle(target_q[YAW] - correction - pose.yaw))
     tracks = track_speeds(cfg.forward_speed, yaw_error, cfg.yaw_gain, robot)
     cmd = rate_limit(previous, plan.flippers[index], max_delta)
