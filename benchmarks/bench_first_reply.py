@@ -5,8 +5,8 @@ kB) and a querier, each its own process on loopback, as the services are (fresh 
 each run). The querier times ``--queries`` round trips, 50 ms apart, in four runs that
 alternate between ``transport/shared_memory/enabled`` false in the router's configuration (in
 a deployment: ``[zenoh.extra] "transport.shared_memory.enabled" = false``, which every session
-takes) and the defaults (shared memory on: payloads of 3 KiB and more go through it,
-``../shared/docs/ZENOH.md``).
+takes; the sessions are configured as the services' are) and the defaults (shared memory on:
+payloads of 3 KiB and more go through it, ``../shared/docs/ZENOH.md``).
 
 Usage: python benchmarks/bench_first_reply.py [--size 40000] [--queries 8]
 """
@@ -15,53 +15,47 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import zenoh
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench_hop import session  # noqa: E402  (this folder: the services' session config)
+
+from shared.demo import free_port  # noqa: E402
 
 KEY = "bench/first_reply"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _conf(role: str, port: int, shm: bool) -> zenoh.Config:
-    c = zenoh.Config()
-    endpoint = json.dumps([f"tcp/127.0.0.1:{port}"])
-    c.insert_json5("mode", json.dumps("router" if role == "router" else "client"))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("listen/endpoints" if role == "router" else "connect/endpoints", endpoint)
-    if role == "router" and not shm:
-        c.insert_json5("transport/shared_memory/enabled", "false")
-    return c
+def _session(role: str, port: int, shm: bool) -> zenoh.Session:
+    extra = {} if shm else {"zenoh": {"extra": {"transport.shared_memory.enabled": False}}}
+    return session(role == "router", port, **extra)
 
 
 def _serve(role: str, port: int, shm: bool, size: int, seconds: float) -> None:
-    with zenoh.open(_conf(role, port, shm)) as session:
+    with _session(role, port, shm) as zs:
         if role == "queryable":
             reply = b"x" * size
 
             def answer(query: zenoh.Query) -> None:
                 query.reply(KEY, reply)
 
-            session.declare_queryable(KEY, answer)
+            zs.declare_queryable(KEY, answer)
         time.sleep(seconds)
 
 
 def _query(port: int, queries: int) -> None:
     """The querier (its own process, fresh in each mode): prints the round trips (ms)."""
-    with zenoh.open(_conf("querier", port, True)) as session:
+    with _session("querier", port, True) as zs:
         time.sleep(1.0)  # the queryable's declaration reaches the router
         out = []
         for _ in range(queries):
             t0 = time.perf_counter()
-            replies = list(session.get(KEY, timeout=5.0))
+            replies = list(zs.get(KEY, timeout=5.0))
             out.append(1e3 * (time.perf_counter() - t0))
             if not replies or replies[0].ok is None:
                 raise RuntimeError("no reply from the queryable")
@@ -86,7 +80,7 @@ def main() -> int:
         return 0
     print(f"round trips of {args.queries} queries answered with {args.size} bytes (ms)")
     for shm in (False, True, False, True):
-        port = _free_port()
+        port = free_port()
         procs = []
         for role in ("router", "queryable", "querier"):
             cmd = [sys.executable, __file__, "--role", role, "--port", str(port)]

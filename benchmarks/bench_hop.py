@@ -15,49 +15,46 @@ Usage: python benchmarks/bench_hop.py [--seconds 12] [--runs 2]
 from __future__ import annotations
 
 import argparse
-import json
-import socket
 import struct
 import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from shared.service import LatestValue  # noqa: E402
+from shared.client import client_session  # noqa: E402
+from shared.demo import free_port, local_env  # noqa: E402
+from shared.deployment import load_deployment  # noqa: E402
+from shared.service import LatestValue, open_session, zenoh_config  # noqa: E402
 
 KEY = "bench/hop"
 PERIOD = 0.01
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _conf(router: bool, port: int) -> zenoh.Config:
-    c = zenoh.Config()
-    c.insert_json5("mode", json.dumps("router" if router else "client"))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    endpoint = json.dumps([f"tcp/127.0.0.1:{port}"])
-    c.insert_json5("listen/endpoints" if router else "connect/endpoints", endpoint)
-    return c
+def session(router: bool, port: int, **sections: dict[str, Any]) -> zenoh.Session:
+    """The router's or a client's session on ``port``, configured as the services' are
+    (``shared.service.zenoh_config``; ``sections``: deployment settings, as ``local_env``)."""
+    cfg = load_deployment(environ=local_env(port, **sections))
+    if not router:
+        return client_session(cfg)
+    conf = zenoh_config(cfg, mode="router", connect=[], listen=cfg.zenoh.router_listen)
+    return open_session(conf, "router")
 
 
 def _router(port: int, seconds: float) -> None:
-    with zenoh.open(_conf(True, port)):
+    with session(True, port):
         time.sleep(seconds)
 
 
 def _publish(port: int, seconds: float) -> None:
-    with zenoh.open(_conf(False, port)) as session:
-        pub = session.declare_publisher(KEY, express=True)
+    with session(False, port) as zs:
+        pub = zs.declare_publisher(KEY, express=True)
         time.sleep(1.0)  # the subscriber's declaration reaches the router
         t0 = time.monotonic()
         k = 0
@@ -77,7 +74,7 @@ def _subscribe(
 ) -> tuple[np.ndarray, np.ndarray]:
     wakes: list[float] = []
     sent: list[float] = []
-    with zenoh.open(_conf(False, port)) as session:
+    with session(False, port) as zs:
         done = threading.Event()
 
         def end_when_gone() -> None:
@@ -88,17 +85,17 @@ def _subscribe(
             except subprocess.TimeoutExpired:
                 publisher.kill()
             if not done.wait(0.5):
-                session.put(KEY, b"")
+                zs.put(KEY, b"")
 
         threading.Thread(target=end_when_gone, daemon=True).start()
         if ring:
-            sub = session.declare_subscriber(KEY, zenoh.handlers.RingChannel(1))
+            sub = zs.declare_subscriber(KEY, zenoh.handlers.RingChannel(1))
             while payload := sub.recv().payload.to_bytes():
                 wakes.append(time.monotonic())
                 sent.append(struct.unpack("<d", payload)[0])
         else:
             holder = LatestValue()
-            session.declare_subscriber(KEY, holder.callback)
+            zs.declare_subscriber(KEY, holder.callback)
             seen = 0
             end = time.monotonic() + seconds
             while time.monotonic() < end:
@@ -131,7 +128,7 @@ def main() -> int:
     print(f"a 100 Hz publisher -> router -> subscriber, {args.seconds:g} s per run")
     for _ in range(args.runs):
         for ring in (False, True):
-            port = _free_port()
+            port = free_port()
             base = [sys.executable, __file__, "--port", str(port), "--seconds"]
             router = subprocess.Popen([*base, str(args.seconds), "--role", "router"])
             time.sleep(0.7)

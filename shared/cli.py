@@ -101,6 +101,27 @@ def _setup_logging(verbosity: int) -> None:
 # argument parsing
 
 
+def add_start_goal_options(p: argparse.ArgumentParser) -> None:
+    """``--start X Y`` and ``--goal X Y`` (m), as ``flipper plan`` and ``flipper demo`` take
+    them (defaults: ``shared.maps.DEFAULT_START``, ``DEFAULT_GOAL``)."""
+    p.add_argument(
+        "--start",
+        nargs=2,
+        type=float,
+        metavar=("X", "Y"),
+        default=list(DEFAULT_START),
+        help="start of S_middle,2 in the world frame (m); default: %(default)s",
+    )
+    p.add_argument(
+        "--goal",
+        nargs=2,
+        type=float,
+        metavar=("X", "Y"),
+        default=list(DEFAULT_GOAL),
+        help="goal (m); the plan ends at its projection on the heading; default: %(default)s",
+    )
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=PROG,
@@ -128,22 +149,7 @@ def _build_parser() -> argparse.ArgumentParser:
         "3 no valid path (no plan written; the figure shows the partial path).",
     )
     p.add_argument("map", metavar="MAP", help="map file (.npz, authors' .png) or scenario spec")
-    p.add_argument(
-        "--start",
-        nargs=2,
-        type=float,
-        metavar=("X", "Y"),
-        default=list(DEFAULT_START),
-        help="start of S_middle,2 in the world frame (m); default: %(default)s",
-    )
-    p.add_argument(
-        "--goal",
-        nargs=2,
-        type=float,
-        metavar=("X", "Y"),
-        default=list(DEFAULT_GOAL),
-        help="goal (m); the plan ends at its projection on the heading; default: %(default)s",
-    )
+    add_start_goal_options(p)
     p.add_argument("--robot", type=Path, help="robot TOML file (default: the built-in robot)")
     p.add_argument("--step", type=float, help="advance per step (m; overrides the config)")
     p.add_argument(

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from shared.cli import add_start_goal_options
 from shared.host_stalls import HostStallWatch, Stall, stalls_overlapping
 from shared.keys import Keys
 from shared.messages import (
@@ -403,22 +404,7 @@ def add_demo_command(sub: Any) -> None:
         " 4 the run did not succeed (its report is written either way)",
     )
     p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="MAP (default %(default)s)")
-    p.add_argument(
-        "--start",
-        nargs=2,
-        type=float,
-        default=[0.0, 0.0],
-        metavar=("X", "Y"),
-        help="S_middle,2's start (m; default 0 0)",
-    )
-    p.add_argument(
-        "--goal",
-        nargs=2,
-        type=float,
-        default=[1.5, 0.0],
-        metavar=("X", "Y"),
-        help="(default 1.5 0)",
-    )
+    add_start_goal_options(p)
     p.add_argument("--step", type=float, help="planner step (m)")
     p.add_argument("--out", default=str(DEFAULT_OUT), help="report folder (default %(default)s)")
     p.add_argument("--replay", metavar="BAG", help="replay a recorded run instead (pose only)")

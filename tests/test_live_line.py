@@ -16,11 +16,15 @@ class _Terminal(io.StringIO):
         return True
 
 
-def test_on_a_terminal_the_line_is_rewritten_within_its_width(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
+@pytest.fixture
+def terminal(monkeypatch: pytest.MonkeyPatch) -> _Terminal:
+    """A terminal 41 columns wide."""
     monkeypatch.setattr("shutil.get_terminal_size", lambda *a, **k: os.terminal_size((41, 24)))
-    out = _Terminal()
+    return _Terminal()
+
+
+def test_on_a_terminal_the_line_is_rewritten_within_its_width(terminal: _Terminal) -> None:
+    out = terminal
     line = LiveLine(out)
     line.show("following " + "x" * 100)
     line.show("done")
@@ -31,11 +35,8 @@ def test_on_a_terminal_the_line_is_rewritten_within_its_width(
     assert parts[2] == "done".ljust(40) + "\n"  # not cut: nothing more
 
 
-def test_on_a_terminal_a_cut_last_line_is_written_in_full_at_the_end(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    monkeypatch.setattr("shutil.get_terminal_size", lambda *a, **k: os.terminal_size((41, 24)))
-    out = _Terminal()
+def test_on_a_terminal_a_cut_last_line_is_written_in_full_at_the_end(terminal: _Terminal) -> None:
+    out = terminal
     line = LiveLine(out)
     stopped = "stopped   target 3/40 " + "y" * 40 + " | pose_stale: no pose for 60 ms"
     line.show(stopped)
