@@ -172,6 +172,7 @@ def test_the_radio_link_cut_mid_run_stops_the_robot_and_nothing_moves_after(
                 latest = latest_status(status)
                 assert latest is not None and latest.run_id == run_id
                 assert latest.state == "stopped", latest
+                t_run2 = time.monotonic()
                 run2 = start_run(session, k, status, ahead=0.2)
                 end = run_end(status, run2, 60)
                 assert end.state == "done", end
@@ -207,5 +208,9 @@ def test_the_radio_link_cut_mid_run_stops_the_robot_and_nothing_moves_after(
         print(out.text()[-15_000:])
     assert rate >= 80, rate  # its own loop went on (a stall of 0.8 s fails this)
     assert stop_t - t_cut <= 3.0 * LEASE_MS / 1000  # seen gone within the lease (margin)
-    assert moving == [], moving[:3]
+    # (run 2's first commands filed here, ahead of its plan, would be after t_run2)
+    assert moving == [], [
+        (f"{t - stop_t:+.3f} s from the stop", f"{t - t_run2:+.3f} s from run 2's execute")
+        for t in moving[:3]
+    ]
     assert abs(x_end - x_stop) < 0.01

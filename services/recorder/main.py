@@ -4,6 +4,11 @@
   deployment). The callbacks only stamp each sample (wall clock and monotonic receive time)
   and put it on a bounded queue (``[recorder] queue``); a full queue drops the sample and
   counts it, so the recorder can never hold up a publisher or a control loop.
+- The callbacks run on Zenoh's receiving thread (``indirect=False``), so the queue holds the
+  samples in the order they came off the link. zenoh-python's default runs each
+  subscriber's callbacks on a thread of their own, and then samples of different keys are
+  queued in any order: a run's first ``servo/command`` could be queued before its
+  ``follower/plan`` and filed with the run before it (``subscribe_in_order``).
 - A run's file opens on its ``follower/plan`` (``<directory>/<run id>.mcap``) and takes every
   sample until the run's ``follower/status`` says ``done`` or ``stopped``, plus ``tail`` s;
   samples outside any run are counted, not written. A new plan closes an open run's file.
@@ -24,6 +29,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import zenoh
 
 from shared.codec import MessageError, decode
 from shared.deployment import DeploymentConfig, is_simulated
@@ -66,6 +73,19 @@ class Intake:
                 self.dropped += lost
 
         return cb
+
+
+def subscribe_in_order(session: Any, prefix: str, topics: list[str], intake: Intake) -> list[Any]:
+    """One subscriber per topic (``<prefix>/<topic>``), whose callbacks all run on Zenoh's
+    receiving thread: samples that share a link (all a publisher sends, through a router)
+    reach ``intake`` in the order they were sent, whatever their keys. The callbacks only
+    stamp and ``put_nowait`` (they never block that thread nor call Zenoh)."""
+    return [
+        session.declare_subscriber(
+            f"{prefix}/{t}", zenoh.handlers.Callback(intake.callback(t), indirect=False)
+        )
+        for t in topics
+    ]
 
 
 class RunSplitter:
@@ -147,9 +167,7 @@ def _body(ctx: ServiceContext) -> None:
     intake = Intake(rc.queue)
     splitter = RunSplitter(directory, configuration_json(ctx.cfg), ctx.keys.prefix, rc.tail)
     topics = list(DATA_KEYS) + (list(SIM_KEYS) if is_simulated(ctx.cfg) else [])
-    subs = [
-        ctx.session.declare_subscriber(f"{ctx.keys.prefix}/{t}", intake.callback(t)) for t in topics
-    ]
+    subs = subscribe_in_order(ctx.session, ctx.keys.prefix, topics, intake)
     ctx.log.info("recording runs into %s (%d keys)", directory.resolve(), len(topics))
     ctx.ready()
     flush_ns = int(rc.flush_period * 1e9)
