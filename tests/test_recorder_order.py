@@ -39,7 +39,11 @@ def test_a_plan_and_the_commands_sent_after_it_are_queued_in_that_order() -> Non
         pub_s = open_session(zenoh_config(cfg), "follower")
         intake = Intake(10 * ROUNDS)
         subs = subscribe_in_order(rec_s, "t", ["follower/plan", "servo/command"], intake)
-        commands = pub_s.declare_publisher("t/servo/command", express=True)
+        # express as the follower's; BLOCK (the follower's drop when congested) so that none
+        # is lost on a loaded machine and the wait below can count them all
+        commands = pub_s.declare_publisher(
+            "t/servo/command", express=True, congestion_control=zenoh.CongestionControl.BLOCK
+        )
         try:
             got: list[_Sample] = []
 
@@ -68,7 +72,12 @@ def test_a_plan_and_the_commands_sent_after_it_are_queued_in_that_order() -> Non
                 )
                 for j in range(3):
                     commands.put(struct.pack("<ii", i, j))
-            wait_for(lambda: len(drain()) >= 4 * ROUNDS, 20, "every sample", period=0.05)
+            wait_for(
+                lambda: sum(s.data != b"probe" for s in drain()) >= 4 * ROUNDS,
+                30,
+                "every sample",
+                period=0.05,
+            )
         finally:
             for s in subs:
                 s.undeclare()
@@ -77,7 +86,7 @@ def test_a_plan_and_the_commands_sent_after_it_are_queued_in_that_order() -> Non
     finally:
         router.close()
     assert intake.dropped == 0
-    got = [s for s in got if s.data != b"probe"]  # a late probe
+    got = [s for s in got if s.data != b"probe"]  # late probes
     plans = [struct.unpack("<i", s.data[:4])[0] for s in got if s.topic == "follower/plan"]
     assert plans == list(range(ROUNDS))
     seen = -1
