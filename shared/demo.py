@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zenoh
 
 from shared.cli import add_start_goal_options
 from shared.host_stalls import HostStallWatch, Stall, stalls_overlapping
@@ -90,8 +91,13 @@ class RunRecorder:
         self._lock = threading.Lock()
         self.raw: dict[str, list[tuple[float, bytes]]] = {k: [] for k in RUN_STREAMS}
         self.t0 = time.monotonic()
+        # on Zenoh's receiving thread: the streams' receive times in the order the samples
+        # came (one thread per subscriber, zenoh-python's default, skews them by ms)
         self._subs = [
-            session.declare_subscriber(keys.prefix + "/" + suffix, self._cb(suffix))
+            session.declare_subscriber(
+                keys.prefix + "/" + suffix,
+                zenoh.handlers.Callback(self._cb(suffix), indirect=False),
+            )
             for suffix in RUN_STREAMS
         ]
 

@@ -216,12 +216,19 @@ def wait_for(cond: Callable[[], Any], timeout: float, what: str, period: float =
 
 
 class Collector:
-    """Every sample of a key with its receive time (monotonic); the callback only appends."""
+    """Every sample of a key with its receive time (monotonic); the callback only appends.
+
+    It runs on Zenoh's receiving thread (``indirect=False``), as the recorder's do: the
+    receive times of several collectors are then in the order the samples came off the link
+    (with zenoh-python's default, one thread per subscriber, they were out of order by up
+    to a few ms, and a latency between two keys measured that too)."""
 
     def __init__(self, session: zenoh.Session, key: str) -> None:
         self.items: list[tuple[float, bytes]] = []
         self._lock = threading.Lock()
-        self._sub = session.declare_subscriber(key, self._cb)
+        self._sub = session.declare_subscriber(
+            key, zenoh.handlers.Callback(self._cb, indirect=False)
+        )
 
     def _cb(self, sample: zenoh.Sample) -> None:
         t = time.monotonic()

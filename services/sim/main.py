@@ -40,12 +40,12 @@ import numpy as np
 import zenoh
 
 from services.sim.motors import BusMotors, MotorLink, ZenohMotors
-from services.sim.world import QuasiStaticWorld, World, WorldError
+from services.sim.world import World, WorldError
+from services.sim.world_process import ProcessWorld, make_world, sim_map
 from shared.clock import ManualClock
 from shared.codec import encode
-from shared.deployment import DeploymentConfig, SimConfig
-from shared.elevation import ElevationMap, MapError
-from shared.inflation import inflate_map
+from shared.deployment import DeploymentConfig
+from shared.elevation import MapError
 from shared.maps import load_map
 from shared.messages import Pose, SimClockTick, SimJointsState
 from shared.pose import matrix_from_quaternion, quaternion_from_matrix
@@ -115,13 +115,29 @@ class Mocap:
 def _body(ctx: ServiceContext) -> None:
     sc = ctx.cfg.sim
     robot = load_robot(sc.robot)
-    emap = load_map(sc.map, (sc.start[0], sc.start[1]), (sc.start[0] + 1.5, sc.start[1]))
-    world = _make_world(sc, emap, robot)
+    world: World
+    if ctx.cfg.time.source == "sim":
+        # one loop steps the world and publishes (lockstep): no clock thread to keep free
+        emap = sim_map(sc)
+        world, source, where = make_world(sc, emap, robot), emap.source, "in process"
+    else:
+        world = ProcessWorld(sc)  # its physics never holds the clock thread's interpreter
+        source, where = world.source, f"in its own process (pid {world.pid})"
+    try:
+        _run(ctx, world, robot, source, where)
+    finally:
+        if isinstance(world, ProcessWorld):
+            world.close()
+
+
+def _run(ctx: ServiceContext, world: World, robot: RobotModel, source: str, where: str) -> None:
+    sc = ctx.cfg.sim
     q = world.q
     ctx.log.info(
-        "%s world %s; robot at (%.3f, %.3f, %.3f) pitch %.1f roll %.1f deg; %g Hz",
+        "%s world %s, stepped %s; robot at (%.3f, %.3f, %.3f) pitch %.1f roll %.1f deg; %g Hz",
         sc.physics,
-        emap.source,
+        source,
+        where,
         q[0],
         q[1],
         q[2],
@@ -152,7 +168,8 @@ def _body(ctx: ServiceContext) -> None:
             ctx.stop.set()
             sub.undeclare()
         return
-    # the clock thread must get the interpreter soon when the world thread is busy stepping
+    # the clock thread must get the interpreter soon when the world thread is busy (the
+    # physics itself runs in the world's process, ProcessWorld)
     sys.setswitchinterval(SWITCH_INTERVAL)
     state = _Shared(world)
     natnet = _natnet_server(ctx.cfg) if sc.wire else None
@@ -176,26 +193,6 @@ def _body(ctx: ServiceContext) -> None:
             natnet.server.stop()
         motors.close()
         sub.undeclare()
-
-
-def _make_world(sc: SimConfig, emap: ElevationMap, robot: RobotModel) -> World:
-    x, y, yaw = sc.start
-    flippers = np.array(sc.start_flippers)
-    if sc.physics == "mujoco":
-        from services.sim.mjcf import physics_settings
-        from services.sim.mujoco_world import MujocoWorld
-
-        world = MujocoWorld(emap, robot, sc, physics_settings(sc), x, y, yaw, flippers)
-        log.info(
-            "MuJoCo physics: friction %g, timestep %g s, height field %g m, %d geoms",
-            sc.friction,
-            sc.physics_timestep,
-            world.terrain.resolution,
-            world.model.ngeom,
-        )
-        return world
-    inflated = inflate_map(emap, robot.geometry.wheel_radius)
-    return QuasiStaticWorld(inflated, robot, sc, x, y, yaw, flippers)
 
 
 @dataclass
