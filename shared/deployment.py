@@ -222,6 +222,12 @@ class ServoDriverConfig(_Section):
     watchdog: float = Field(0.1, gt=0, description="s without a command: tracks stop")
     state_rate: float = Field(100.0, ge=50, description="Hz of servo/state")
     joint_state_timeout: float = Field(0.1, gt=0, description="s without sim joint state: error")
+    startup_state_timeout: float = Field(
+        30.0,
+        gt=0,
+        description="s to wait at start for a first valid joint state (where the flippers"
+        " are) before refusing to start",
+    )
 
 
 class SimConfig(_Section):

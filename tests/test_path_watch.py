@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 
 from services.follower.path_watch import first_blocked
@@ -83,11 +85,17 @@ def test_the_path_is_checked_with_the_plan_s_own_settings() -> None:
     emap = _flat()
     q = _plan(emap)
     loose = PlannerConfig(tol=0.02)
-    cfg, own = check_settings({"planner": loose.model_dump(mode="json")})
-    assert own and cfg == loose
-    for doc in ({}, {"planner": {"name": "baseline"}}, {"planner": "x"}):
-        cfg, own = check_settings(doc)  # type: ignore[arg-type]
-        assert not own and cfg == PlannerConfig()
+    cfg, why = check_settings({"planner": loose.model_dump(mode="json")})
+    assert why is None and cfg == loose
+    for doc, said in (
+        ({}, "no planner settings"),
+        ({"planner": {"name": "baseline"}}, "not valid planner settings .* name: Extra"),
+        ({"planner": {"tol": -1.0}}, "not valid planner settings .* tol: Input should be"),
+        ({"planner": "x"}, "not a table"),
+    ):
+        cfg, why = check_settings(doc)  # type: ignore[arg-type]
+        assert why is not None and re.search(said, why), why
+        assert cfg == PlannerConfig()
     h = emap.heights.copy()
     cols = np.arange(h.shape[1]) * RES + emap.origin[0]
     h[:, (cols >= 0.40) & (cols <= 0.50)] = 0.01  # 1 cm: within 2 cm, beyond the default

@@ -150,11 +150,11 @@ def test_malformed_messages_stop_and_pose_loss() -> None:
                     st.session.put(key, g)
             for g in GARBAGE:
                 for key in (k.plan, k.follower_execute):
-                    for reply in st.session.get(key, payload=g, timeout=10.0):
-                        assert reply.err is not None
-                        assert (
-                            decode(reply.err.payload.to_bytes(), ErrorReply).error == "bad_request"
-                        )
+                    replies = list(st.session.get(key, payload=g, timeout=10.0))
+                    assert len(replies) == 1, (key, g[:40], len(replies))  # never silence
+                    err = replies[0].err
+                    assert err is not None
+                    assert decode(err.payload.to_bytes(), ErrorReply).error == "bad_request"
             wait_for(lambda: len(poses.snapshot()) > 50, 5, "poses flowing after the garbage")
             assert st.launcher.dead() == []
             for name in (

@@ -287,12 +287,13 @@ class Follower:
             raise _ExecuteError(
                 "precondition", f"not reachable (stop_on_link_loss): {', '.join(gone)}"
             )
-        check, own = check_settings(doc)
+        check, why_default = check_settings(doc)
         run = Run(secrets.token_hex(6), plan, initial_state(self.clock.now()), dict(doc), check)
-        if not own:
-            log.info(
-                "run %s: the plan has no planner settings; the map watch uses the defaults",
+        if why_default is not None:
+            log.warning(
+                "run %s: %s; the map watch checks its path with the default settings",
                 run.run_id,
+                why_default,
             )
         # the plan goes out before the run's first status, so a recorder files it first
         self.ctx.session.put(

@@ -29,19 +29,28 @@ class Blocked:
     clearance: float  # m (negative: below the terrain)
 
 
-def check_settings(plan_doc: dict[str, object]) -> tuple[PlannerConfig, bool]:
+def check_settings(plan_doc: dict[str, object]) -> tuple[PlannerConfig, str | None]:
     """The planner settings a plan's path was checked with (its ``planner`` entry, as the
-    planner writes it), and whether they were there: a plan from elsewhere (a baseline, an
-    edited file) without valid settings gives the defaults and False, for the caller to say."""
+    planner writes it) and None; for a plan from elsewhere (a baseline, an edited file)
+    without them, or whose entry is not valid planner settings, the defaults and why, for
+    the caller to say."""
     from pydantic import ValidationError
 
     planner = plan_doc.get("planner")
-    if isinstance(planner, dict):
-        try:
-            return PlannerConfig.model_validate(planner), True
-        except ValidationError:
-            pass
-    return PlannerConfig(), False
+    if planner is None:
+        return PlannerConfig(), "the plan has no planner settings"
+    if not isinstance(planner, dict):
+        return PlannerConfig(), f"the plan's planner entry is not a table ({planner!r:.40})"
+    try:
+        return PlannerConfig.model_validate(planner), None
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        return (
+            PlannerConfig(),
+            f"the plan's planner entry is not valid planner settings ({exc.error_count()}"
+            f" errors; first: {where}: {first['msg']})",
+        )
 
 
 def first_blocked(

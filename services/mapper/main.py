@@ -36,6 +36,8 @@ from shared.service import QueryServer, SampleQueue, ServiceContext, log_limited
 
 log = logging.getLogger("flipper.mapper")
 
+PATCH_QUEUE = 64  # map patches waiting for re-inflation; beyond, the oldest is dropped (logged)
+
 
 class MapState:
     """The mapper's maps; every change bumps ``seq``. Thread-safe."""
@@ -145,13 +147,25 @@ def _body(ctx: ServiceContext) -> None:
             internal_reply=_internal,
         ),
     ]
-    patches = SampleQueue(64)
+    patches = SampleQueue(PATCH_QUEUE)
     sub = ctx.session.declare_subscriber(k.map_patch, patches.callback)
     publish()
     ctx.ready()
+    dropped_seen = 0
     try:
         while not ctx.stop.is_set():
             item = patches.get(timeout=0.1)
+            if patches.dropped != dropped_seen:  # a burst faster than re-inflation
+                log_limited(
+                    ctx.log,
+                    "dropped",
+                    logging.WARNING,
+                    "%d map patches dropped so far (the oldest, queue of %d full): the map"
+                    " misses them",
+                    patches.dropped,
+                    PATCH_QUEUE,
+                )
+                dropped_seen = patches.dropped
             if item is None:
                 continue
             try:

@@ -26,7 +26,7 @@ from shared.cli import BadInputError, load_planner_config
 from shared.codec import MessageError, decode, encode
 from shared.contact import warm_up
 from shared.deployment import DeploymentConfig
-from shared.elevation import ElevationMap
+from shared.elevation import ElevationMap, MapError
 from shared.map_wire import map_from_message
 from shared.messages import ErrorReply, InflatedMapMessage, PlanReply, PlanRequest
 from shared.plan_io import plan_to_dict
@@ -169,8 +169,14 @@ def _handle(service: PlanService) -> Any:
 
 
 def _live_from(payload: bytes) -> LiveMap:
+    """The map of a ``map/inflated`` payload; MessageError when it is not a valid message
+    or its map is not usable (all unknown, too small, infinite heights: ``MapError``)."""
     msg = decode(payload, InflatedMapMessage)
-    return LiveMap(map_from_message(msg), msg.radius, msg.epoch, msg.seq, msg.sha256)
+    try:
+        emap = map_from_message(msg)
+    except MapError as exc:
+        raise MessageError(f"unusable map: {exc}") from None
+    return LiveMap(emap, msg.radius, msg.epoch, msg.seq, msg.sha256)
 
 
 def _fetch_map(ctx: ServiceContext, timeout: float) -> LiveMap | None:

@@ -113,7 +113,8 @@ class RunSplitter:
         if s.topic == "follower/status" and self.ends_at is None:
             try:
                 st = decode(s.data, FollowerStatus)
-            except MessageError:
+            except MessageError as exc:  # recorded as it came; it cannot end the run
+                log_limited(log, "status", logging.WARNING, "follower/status unreadable: %s", exc)
                 return
             if st.run_id == self.run_id and st.state in ("done", "stopped"):
                 self.ends_at = s.mono_ns + self.tail_ns

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import time
 from typing import Any
 
 import numpy as np
@@ -29,6 +30,8 @@ from shared.robot import load_robot
 from shared.service import LatestValue, ServiceContext, StartupError, log_limited, main_of
 
 log = logging.getLogger("flipper.servo_driver")
+
+STARTUP_POLL = 0.01  # s between reads while waiting for the first valid joint state
 
 
 def state_message(st: BackendState | None, targets: Targets) -> ServoState:
@@ -69,6 +72,33 @@ def state_message(st: BackendState | None, targets: Targets) -> ServoState:
     )
 
 
+def _first_flippers(ctx: ServiceContext, backend: Any, timeout: float) -> np.ndarray | None:
+    """Where the flippers are, from the backend's first valid state (4,) rad: the rate limit
+    starts from there, so the first command never jumps them. Waits up to ``timeout`` s of
+    the service's clock (the simulated world may still be starting); StartupError when no
+    valid state came (the last error said), None when the service is stopped meanwhile.
+    The wait is wall time: it is about processes starting (under ``[time] source = "sim"``
+    the service's clock does not run before the world does)."""
+    clock = ctx.clock
+    deadline = time.monotonic() + timeout
+    why = "no state at all"
+    while not ctx.stop.is_set():
+        first = backend.read(clock.now())
+        if first is not None and first.error is None:
+            return np.asarray(first.flippers, dtype=np.float64)
+        if first is not None:
+            why = f"the last said: {first.error}"
+        if time.monotonic() >= deadline:
+            raise StartupError(
+                f"no valid joint state from the {ctx.cfg.servo_driver.backend} backend in"
+                f" {timeout:g} s ({why}): where the flippers are is unknown, and the first"
+                " command's rate limit has to start there ([servo_driver]"
+                " startup_state_timeout)"
+            )
+        ctx.stop.wait(STARTUP_POLL)
+    return None
+
+
 def _body(ctx: ServiceContext) -> None:
     sc = ctx.cfg.servo_driver
     robot = load_robot(sc.robot)
@@ -90,8 +120,9 @@ def _body(ctx: ServiceContext) -> None:
     # start from where the flippers are (never command a jump to 0 at the first tick); the
     # first read of the dynamixel backend writes zero tracks and no flipper goal
     clock = ctx.clock  # [time] source: the watchdog, the rate limit and the tick run on it
-    first = backend.read(clock.now())
-    flippers0 = first.flippers if first is not None and first.error is None else np.zeros(4)
+    flippers0 = _first_flippers(ctx, backend, sc.startup_state_timeout)
+    if flippers0 is None:
+        return  # stopped while waiting
     core = DriverCore(limits_of(robot), sc.watchdog, flippers0)
     commands = LatestValue(clock)
     sub = ctx.session.declare_subscriber(ctx.keys.servo_command, commands.callback)
