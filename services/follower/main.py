@@ -87,6 +87,7 @@ from shared.service import (
 log = logging.getLogger("flipper.follower")
 
 IDLE_STATUS_PERIOD = 1.0
+MAP_WATCH_POLL = 0.2  # s: how soon the map watch looks at a run that has just started
 START_POSE_MAX_AGE = 0.5  # s: a pose older than this cannot vouch for the start
 REPLAN_STOP_WAIT = 1.0  # s the map watch waits for the loop to stop a blocked run
 
@@ -316,14 +317,20 @@ class Follower:
         configuration just passed is asked for and started like an operator's execute."""
         drop_realtime()  # a path check may take long: never at the control loop's priority
         seen = 0
+        checked: tuple[str, int] | None = None  # (run id, map count) of the last check
         while not self.ctx.stop.is_set():
-            item = self.maps.wait_newer(seen, 0.2)
-            if item is None:
-                continue
-            seen = item.count
+            woke = self.maps.wait_newer(seen, MAP_WATCH_POLL)
+            if woke is not None:
+                seen = woke.count
             run = self.run
             if run is None or run.state.phase not in ACTIVE_PHASES:
                 continue
+            # the latest map against this run, once: also a map that came while the run was
+            # accepted but not yet started (it would otherwise be passed over for good)
+            item = self.maps.latest()
+            if item is None or checked == (run.run_id, item.count):
+                continue
+            checked = (run.run_id, item.count)
             try:
                 msg = decode(item.payload, InflatedMapMessage)
                 inflated = map_from_message(msg)
