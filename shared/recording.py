@@ -153,9 +153,13 @@ def read_recording(path: Path | str) -> Recording:
     return rec
 
 
-def run_log_from_samples(samples: Mapping[str, list[tuple[float, bytes]]], t0: float) -> Any:
+def run_log_from_samples(
+    samples: Mapping[str, list[tuple[float, bytes]]], t0: float, run_id: str | None = None
+) -> Any:
     """The run's streams as a ``shared.run_report.RunLog``, times in s since ``t0``; samples
-    that are not valid messages are skipped (as the follower skips them)."""
+    that are not valid messages are skipped (as the follower skips them). With ``run_id``,
+    only that run's statuses (a file opens on its plan, which can come just before the
+    previous run's last status)."""
     from shared.run_report import RunLog
 
     def dec(key: str, kind: Any) -> list[tuple[float, Any]]:
@@ -171,6 +175,8 @@ def run_log_from_samples(samples: Mapping[str, list[tuple[float, bytes]]], t0: f
     cmds = dec("servo/command", ServoCommand)
     states = dec("servo/state", ServoState)
     stats = dec("follower/status", FollowerStatus)
+    if run_id is not None:
+        stats = [(t, m) for t, m in stats if m.run_id == run_id]
     return RunLog(
         pose_t=np.array([t for t, _ in poses], dtype=np.float64),
         pose_position=np.array([m.position for _, m in poses]).reshape(-1, 3),

@@ -47,7 +47,8 @@ def recording_report_inputs(path: Path) -> ReportInputs:
         "recorder": rec.metadata.get("recorder"),
         "recorded_keys": {k: len(v) for k, v in sorted(rec.samples.items())},
     }
-    return ReportInputs(dict(rp.plan), run_log_from_samples(rec.samples, rec.t0), robot, extra)
+    log = run_log_from_samples(rec.samples, rec.t0, rp.run_id)
+    return ReportInputs(dict(rp.plan), log, robot, extra)
 
 
 def report_inputs(path: Path) -> ReportInputs:

@@ -138,6 +138,22 @@ def test_run_log_skips_what_is_not_a_valid_message() -> None:
     assert log.command_t.size == 0
 
 
+def test_run_log_of_a_run_keeps_only_its_own_statuses() -> None:
+    """A run's file opens on its plan, which can come just before the previous run's last
+    (stopped) status: the report of the new run must not count that stop."""
+    samples = {
+        "follower/status": [
+            (10.0, _status("old", "stopped")),
+            (10.01, _status("new", "preparing")),
+            (10.02, _status("new", "done")),
+        ],
+    }
+    assert run_log_from_samples(samples, 10.0).status_state == ("stopped", "preparing", "done")
+    log = run_log_from_samples(samples, 10.0, "new")
+    assert log.status_state == ("preparing", "done")
+    assert log.status_t.tolist() == pytest.approx([0.01, 0.02])
+
+
 def test_flipper_report_on_a_bad_file_exits_2_and_writes_nothing(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
