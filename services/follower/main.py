@@ -583,17 +583,21 @@ def _body(ctx: ServiceContext) -> None:
                         f"path_blocked: configuration {b.index} (s = {run.plan.s[b.index]:.3f} m)"
                         f" fails {b.check} on the changed map (seq {block.seq})",
                     )
+            # a pose that is not a valid message, or says tracking is lost, drives nothing;
+            # the timeouts and the status below go on as with no pose at all
+            m: Pose | None = None
             if item is not None:
                 seen = item.count
                 try:
                     m = decode(item.payload, Pose)
                 except MessageError as exc:
                     log_limited(ctx.log, "pose", logging.WARNING, "tracker/pose ignored: %s", exc)
-                    continue
-                f.pose_arrivals.append((item.t, item.count))
-                if not m.valid:
-                    log_limited(ctx.log, "invalid", logging.WARNING, "invalid pose ignored")
-                    continue
+                else:
+                    f.pose_arrivals.append((item.t, item.count))
+                    if not m.valid:
+                        log_limited(ctx.log, "invalid", logging.WARNING, "invalid pose ignored")
+                        m = None
+            if item is not None and m is not None:
                 pose = pose_sample(item.t, m.position, m.orientation, m.valid, robot)
                 f.last_pose = pose
                 last_pose_t = item.t
