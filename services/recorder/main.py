@@ -180,10 +180,13 @@ def _body(ctx: ServiceContext) -> None:
                 s = intake.queue.get(timeout=0.1)
             except queue.Empty:
                 s = None
-            if s is not None:
-                splitter.take(s, intake)
             now = time.monotonic_ns()
-            splitter.tick(now, intake)
+            if s is not None:
+                splitter.take(s, intake)  # closes a finished run by the sample's own time
+            else:
+                # nothing queued: a finished run's tail may have passed with no sample (a
+                # backlog, by now's time, would have closed it on samples still to come)
+                splitter.tick(now, intake)
             if now - last_flush >= flush_ns:
                 if splitter.writer is not None:
                     splitter.writer.flush()
