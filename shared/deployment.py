@@ -180,6 +180,9 @@ class FollowerConfig(_Section):
     stuck_angle: float = Field(math.radians(10), gt=0, description="rad of flipper lag")
     stuck_time: float = Field(0.5, gt=0, description="s of lag beyond stuck_angle: stop")
     corridor: float = Field(0.05, gt=0, description="m laterally from the path: stop")
+    start_pose_max_age: float = Field(
+        0.5, gt=0, description="s: an execute needs a tracked pose at most this old"
+    )
     start_position_tolerance: float = Field(0.03, gt=0, description="m")
     start_yaw_tolerance: float = Field(math.radians(5), gt=0, description="rad")
     flipper_ready_tolerance: float = Field(
@@ -200,6 +203,12 @@ class FollowerConfig(_Section):
         True,
         description="when a changed map blocks the path ahead (the run stops at once): ask the "
         "planner for a new plan from the configuration just passed and follow it",
+    )
+    replan_stop_wait: float = Field(
+        1.0, gt=0, description="s the map watch waits for the blocked run to stop before a replan"
+    )
+    map_query_timeout: float = Field(
+        5.0, gt=0, description="s to wait for the mapper's map (an execute's live-map check)"
     )
 
     @field_validator("stop_on_link_loss")

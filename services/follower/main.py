@@ -88,8 +88,7 @@ log = logging.getLogger("flipper.follower")
 
 IDLE_STATUS_PERIOD = 1.0
 MAP_WATCH_POLL = 0.2  # s: how soon the map watch looks at a run that has just started
-START_POSE_MAX_AGE = 0.5  # s: a pose older than this cannot vouch for the start
-REPLAN_STOP_WAIT = 1.0  # s the map watch waits for the loop to stop a blocked run
+REPLAN_POLL = 0.01  # s between looks at a blocked run, waiting for the loop to stop it
 
 
 class _ExecuteError(Exception):
@@ -183,13 +182,16 @@ class Follower:
             return None
         try:
             m = decode(item.payload, Pose)
-        except MessageError:
+        except MessageError as exc:  # the loop says so too; here it is why none is usable
+            log_limited(log, "latest-pose", logging.WARNING, "latest tracker/pose: %s", exc)
             return None
         return pose_sample(item.t, m.position, m.orientation, m.valid, self.robot)
 
     # --- execute ------------------------------------------------------------------------
     def _live_map_sha(self) -> str:
-        for reply in self.ctx.session.get(self.ctx.keys.map_elevation, timeout=5.0):
+        for reply in self.ctx.session.get(
+            self.ctx.keys.map_elevation, timeout=self.cfg.map_query_timeout
+        ):
             if reply.ok is not None:
                 try:
                     return decode(reply.ok.payload.to_bytes(), MapMessage).sha256
@@ -276,7 +278,7 @@ class Follower:
         if pose is None or not pose.valid:
             raise _ExecuteError("precondition", "no valid tracked pose")
         age = self.clock.now() - pose.t
-        if age > START_POSE_MAX_AGE:
+        if age > self.cfg.start_pose_max_age:
             raise _ExecuteError("precondition", f"the latest pose is {age:.2f} s old")
         why = check_start(plan, pose, self.robot, self.cfg)
         if why is not None:
@@ -367,9 +369,11 @@ class Follower:
 
     def _replan(self, run: Run) -> None:
         """Ask for a new plan from the configuration the stopped run passed last; start it."""
-        deadline = time.monotonic() + REPLAN_STOP_WAIT
-        while run.state.phase in ACTIVE_PHASES and time.monotonic() < deadline:
-            time.sleep(0.01)  # the loop stops the run at its next step
+        deadline = self.clock.now() + self.cfg.replan_stop_wait  # the follower's clock
+        while run.state.phase in ACTIVE_PHASES and self.clock.now() < deadline:
+            # the loop stops the run at its next step
+            if self.ctx.stop.wait(self.clock.wall_timeout(REPLAN_POLL)):
+                return
         if run.state.phase in ACTIVE_PHASES:
             log.error("run %s: not stopped after its path was blocked; not replanning", run.run_id)
             return
