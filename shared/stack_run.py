@@ -76,7 +76,11 @@ class _Ticks:
             with self._lock:
                 self.pairs.append((t, tick.time))
 
-        self._sub = session.declare_subscriber(key, cb)
+        # on Zenoh's receiving thread, as the run recorder's: the ticks' receive times on
+        # the same timeline as the streams' (the wall-to-sim map below interpolates them)
+        import zenoh
+
+        self._sub = session.declare_subscriber(key, zenoh.handlers.Callback(cb, indirect=False))
 
     def now(self) -> float:
         """The latest simulated time received (NaN before the first tick)."""
