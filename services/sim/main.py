@@ -7,7 +7,9 @@ Two threads:
   ``sim/joints/state`` (what the motors measure), both made from the world's latest state
   ``FRAME_LEAD`` (2 ms) before each tick and sent on it, so both streams keep the clock's
   period whatever a world step or the clock thread's own work costs;
-- the world, stepped as often (by the real time elapsed, at most ``MAX_STEP`` at once): takes
+- the world, stepped as often (by the real time elapsed, at most ``MAX_STEP`` at once; the
+  physics itself runs in a child process, ``services.sim.world_process.ProcessWorld``, so it
+  never holds the interpreter the clock thread needs): takes
   the latest ``sim/joints/command`` from the servo driver's ``sim`` backend (none, or none for
   ``[sim] motor_watchdog``, 100 ms: zero track speed, flippers held), integrates the track
   speeds into motion over the terrain, moves the flippers at the motors' speed, and solves the
