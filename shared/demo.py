@@ -27,7 +27,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import zenoh
 
 from shared.cli import add_start_goal_options
 from shared.host_stalls import HostStallWatch, Stall, stalls_overlapping
@@ -38,6 +37,7 @@ from shared.messages import (
     PlanRequest,
 )
 from shared.recording import RUN_STREAMS, run_log_from_samples
+from shared.service import subscribe_in_order
 
 log = logging.getLogger("flipper.demo")
 
@@ -91,13 +91,9 @@ class RunRecorder:
         self._lock = threading.Lock()
         self.raw: dict[str, list[tuple[float, bytes]]] = {k: [] for k in RUN_STREAMS}
         self.t0 = time.monotonic()
-        # on Zenoh's receiving thread: the streams' receive times in the order the samples
-        # came (one thread per subscriber, zenoh-python's default, skews them by ms)
+        # the streams' receive times in the order the samples came
         self._subs = [
-            session.declare_subscriber(
-                keys.prefix + "/" + suffix,
-                zenoh.handlers.Callback(self._cb(suffix), indirect=False),
-            )
+            subscribe_in_order(session, keys.prefix + "/" + suffix, self._cb(suffix))
             for suffix in RUN_STREAMS
         ]
 

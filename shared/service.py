@@ -56,6 +56,7 @@ __all__ = [
     "run_service",
     "service_parser",
     "setup_logging",
+    "subscribe_in_order",
     "zenoh_config",
 ]
 
@@ -480,6 +481,20 @@ def main_of(
 # has no timed receive, and the follower must wake 50 ms after the last pose, so the
 # latest-value streams use LatestValue: its callback only stores the payload with its
 # receive time and notifies a condition; the service's own thread waits with a timeout.
+
+
+def subscribe_in_order(
+    session: zenoh.Session, key: str, callback: Callable[[zenoh.Sample], None]
+) -> zenoh.Subscriber[None]:
+    """A subscriber whose ``callback`` runs on Zenoh's receiving thread (``indirect=False``):
+    samples that share a link (all a publisher sends, through a router) reach the callbacks
+    of every such subscriber in the order they were sent, whatever their keys, and receive
+    times stamped there follow that order. zenoh-python's default runs each subscriber's
+    callbacks on a thread of their own, which reorders samples of different keys by up to a
+    few ms (a run's first commands came ahead of its plan: ``tests/test_recorder_order.py``).
+    For recorders and observers whose callbacks only stamp and store: such a callback must
+    never block nor call Zenoh, since it holds up the link's reception."""
+    return session.declare_subscriber(key, zenoh.handlers.Callback(callback, indirect=False))
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ import numpy as np
 
 from shared.demo import RunRecorder, ServiceLog, free_port, local_env
 from shared.operator_cli import StatusWatcher
+from shared.service import subscribe_in_order
 
 log = logging.getLogger("flipper.stack_run")
 
@@ -76,11 +77,9 @@ class _Ticks:
             with self._lock:
                 self.pairs.append((t, tick.time))
 
-        # on Zenoh's receiving thread, as the run recorder's: the ticks' receive times on
-        # the same timeline as the streams' (the wall-to-sim map below interpolates them)
-        import zenoh
-
-        self._sub = session.declare_subscriber(key, zenoh.handlers.Callback(cb, indirect=False))
+        # in arrival order, as the run recorder's: the ticks' receive times on the streams'
+        # timeline (the wall-to-sim map below interpolates them)
+        self._sub = subscribe_in_order(session, key, cb)
 
     def now(self) -> float:
         """The latest simulated time received (NaN before the first tick)."""

@@ -33,6 +33,7 @@ from shared.messages import (
     FollowerStatus,
     PlanRequest,
 )
+from shared.service import subscribe_in_order
 
 COMMANDS = {
     "router": "flipper-router",
@@ -218,17 +219,14 @@ def wait_for(cond: Callable[[], Any], timeout: float, what: str, period: float =
 class Collector:
     """Every sample of a key with its receive time (monotonic); the callback only appends.
 
-    It runs on Zenoh's receiving thread (``indirect=False``), as the recorder's do: the
-    receive times of several collectors are then in the order the samples came off the link
-    (with zenoh-python's default, one thread per subscriber, they were out of order by up
-    to a few ms, and a latency between two keys measured that too)."""
+    Its receive times follow the order the samples came in, across collectors of several
+    keys (``shared.service.subscribe_in_order``): a latency between two keys measures the
+    system, not the observer's threads."""
 
     def __init__(self, session: zenoh.Session, key: str) -> None:
         self.items: list[tuple[float, bytes]] = []
         self._lock = threading.Lock()
-        self._sub = session.declare_subscriber(
-            key, zenoh.handlers.Callback(self._cb, indirect=False)
-        )
+        self._sub = subscribe_in_order(session, key, self._cb)
 
     def _cb(self, sample: zenoh.Sample) -> None:
         t = time.monotonic()

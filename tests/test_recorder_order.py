@@ -4,19 +4,18 @@ A run's plan goes out as a ``put`` (``CongestionControl.BLOCK``, batched) and it
 an express publisher right after; with zenoh-python's default callbacks (one thread per
 subscriber) the recorder saw some commands before the plan they follow and filed them with
 the previous run (a CI failure of ``test_system_link_cut``). With the default callbacks
-this test sees most rounds out of order; ``subscribe_in_order`` must see none.
+this test sees most rounds out of order; ``subscribe_topics`` must see none.
 """
 
 from __future__ import annotations
 
-import json
 import queue
 import struct
 
 import zenoh
 
-from services.recorder.main import Intake, _Sample, subscribe_in_order
-from shared.demo import free_port
+from services.recorder.main import Intake, _Sample, subscribe_topics
+from shared.demo import free_port, local_env
 from shared.deployment import load_deployment
 from shared.service import open_session, zenoh_config
 from tests.system_harness import wait_for
@@ -26,19 +25,15 @@ PLAN_BYTES = 20_000  # a plan of some 100 configurations; over the SHM threshold
 
 
 def test_a_plan_and_the_commands_sent_after_it_are_queued_in_that_order() -> None:
-    port = free_port()
-    ep = f"tcp/127.0.0.1:{port}"
-    env = {
-        "FLIPPER_ZENOH__CONNECT": json.dumps([ep]),
-        "FLIPPER_ZENOH__ROUTER_LISTEN": json.dumps([ep]),
-    }
-    cfg = load_deployment(None, environ=env)
-    router = open_session(zenoh_config(cfg, mode="router", listen=[ep], connect=[]), "router")
+    cfg = load_deployment(None, environ=local_env(free_port()))
+    router = open_session(
+        zenoh_config(cfg, mode="router", listen=cfg.zenoh.router_listen, connect=[]), "router"
+    )
     try:
         rec_s = open_session(zenoh_config(cfg), "recorder")
         pub_s = open_session(zenoh_config(cfg), "follower")
         intake = Intake(10 * ROUNDS)
-        subs = subscribe_in_order(rec_s, "t", ["follower/plan", "servo/command"], intake)
+        subs = subscribe_topics(rec_s, "t", ["follower/plan", "servo/command"], intake)
         # express as the follower's; BLOCK (the follower's drop when congested) so that none
         # is lost on a loaded machine and the wait below can count them all
         commands = pub_s.declare_publisher(

@@ -335,12 +335,12 @@ class Follower:
             checked = (run.run_id, item.count)
             try:
                 msg = decode(item.payload, InflatedMapMessage)
+                if msg.sha256 == run.doc.get("map", {}).get("sha256"):
+                    continue  # the map the plan was made on (the usual case at a run's start)
                 inflated = map_from_message(msg)
             except (MessageError, MapError) as exc:
                 log_limited(log, "map", logging.WARNING, "map/inflated ignored: %s", exc)
                 continue
-            if msg.sha256 == run.doc.get("map", {}).get("sha256"):
-                continue  # the map the plan was made on
             t0 = time.perf_counter()
             b = first_blocked(
                 run.plan.configurations, run.state.target_index, inflated, self.robot, run.check

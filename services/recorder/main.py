@@ -8,7 +8,7 @@
   samples in the order they came off the link. zenoh-python's default runs each
   subscriber's callbacks on a thread of their own, and then samples of different keys are
   queued in any order: a run's first ``servo/command`` could be queued before its
-  ``follower/plan`` and filed with the run before it (``subscribe_in_order``).
+  ``follower/plan`` and filed with the run before it (``shared.service.subscribe_in_order``).
 - A run's file opens on its ``follower/plan`` (``<directory>/<run id>.mcap``) and takes every
   sample until the run's ``follower/status`` says ``done`` or ``stopped``, plus ``tail`` s;
   samples outside any run are counted, not written. A new plan closes an open run's file.
@@ -30,14 +30,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import zenoh
-
 from shared.codec import MessageError, decode
 from shared.deployment import DeploymentConfig, is_simulated
 from shared.messages import FollowerStatus, RunPlan
 from shared.recording import RunFileWriter, configuration_json
 from shared.security import DATA_KEYS, SIM_KEYS
-from shared.service import ServiceContext, log_limited, main_of
+from shared.service import ServiceContext, log_limited, main_of, subscribe_in_order
 
 log = logging.getLogger("flipper.recorder")
 _RUN_ID = re.compile(r"[A-Za-z0-9_\-]{1,64}\Z")
@@ -75,17 +73,10 @@ class Intake:
         return cb
 
 
-def subscribe_in_order(session: Any, prefix: str, topics: list[str], intake: Intake) -> list[Any]:
-    """One subscriber per topic (``<prefix>/<topic>``), whose callbacks all run on Zenoh's
-    receiving thread: samples that share a link (all a publisher sends, through a router)
-    reach ``intake`` in the order they were sent, whatever their keys. The callbacks only
-    stamp and ``put_nowait`` (they never block that thread nor call Zenoh)."""
-    return [
-        session.declare_subscriber(
-            f"{prefix}/{t}", zenoh.handlers.Callback(intake.callback(t), indirect=False)
-        )
-        for t in topics
-    ]
+def subscribe_topics(session: Any, prefix: str, topics: list[str], intake: Intake) -> list[Any]:
+    """One subscriber per topic (``<prefix>/<topic>``) feeding ``intake`` in the order the
+    samples came (``shared.service.subscribe_in_order``)."""
+    return [subscribe_in_order(session, f"{prefix}/{t}", intake.callback(t)) for t in topics]
 
 
 class RunSplitter:
@@ -168,7 +159,7 @@ def _body(ctx: ServiceContext) -> None:
     intake = Intake(rc.queue)
     splitter = RunSplitter(directory, configuration_json(ctx.cfg), ctx.keys.prefix, rc.tail)
     topics = list(DATA_KEYS) + (list(SIM_KEYS) if is_simulated(ctx.cfg) else [])
-    subs = subscribe_in_order(ctx.session, ctx.keys.prefix, topics, intake)
+    subs = subscribe_topics(ctx.session, ctx.keys.prefix, topics, intake)
     ctx.log.info("recording runs into %s (%d keys)", directory.resolve(), len(topics))
     ctx.ready()
     flush_ns = int(rc.flush_period * 1e9)

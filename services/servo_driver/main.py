@@ -24,7 +24,7 @@ from services.servo_driver.backends import make_backend
 from services.servo_driver.core import BackendState, DriverCore, Targets
 from services.servo_driver.limits import limits_of
 from shared.codec import MessageError, decode, encode
-from shared.deployment import DeploymentConfig
+from shared.deployment import DeploymentConfig, ServoDriverConfig
 from shared.messages import JOINTS, JointReport, ServoCommand, ServoState
 from shared.robot import load_robot
 from shared.service import LatestValue, ServiceContext, StartupError, log_limited, main_of
@@ -75,10 +75,9 @@ def state_message(st: BackendState | None, targets: Targets) -> ServoState:
 def _first_flippers(ctx: ServiceContext, backend: Any, timeout: float) -> np.ndarray | None:
     """Where the flippers are, from the backend's first valid state (4,) rad: the rate limit
     starts from there, so the first command never jumps them. Waits up to ``timeout`` s of
-    the service's clock (the simulated world may still be starting); StartupError when no
-    valid state came (the last error said), None when the service is stopped meanwhile.
-    The wait is wall time: it is about processes starting (under ``[time] source = "sim"``
-    the service's clock does not run before the world does)."""
+    wall time (the simulated world may still be starting; under ``[time] source = "sim"``
+    the service's own clock does not run before the world does); StartupError when no valid
+    state came (the last error said), None when the service is stopped meanwhile."""
     clock = ctx.clock
     deadline = time.monotonic() + timeout
     why = "no state at all"
@@ -97,6 +96,14 @@ def _first_flippers(ctx: ServiceContext, backend: Any, timeout: float) -> np.nda
             )
         ctx.stop.wait(STARTUP_POLL)
     return None
+
+
+def _close_backend(backend: Any, sc: ServoDriverConfig) -> None:
+    """Close the backend (dynamixel: torque off first when ``torque_off_on_exit``)."""
+    if sc.backend == "dynamixel":
+        backend.close(torque_off=sc.torque_off_on_exit)
+    else:
+        backend.close()
 
 
 def _body(ctx: ServiceContext) -> None:
@@ -120,9 +127,14 @@ def _body(ctx: ServiceContext) -> None:
     # start from where the flippers are (never command a jump to 0 at the first tick); the
     # first read of the dynamixel backend writes zero tracks and no flipper goal
     clock = ctx.clock  # [time] source: the watchdog, the rate limit and the tick run on it
-    flippers0 = _first_flippers(ctx, backend, sc.startup_state_timeout)
+    try:
+        flippers0 = _first_flippers(ctx, backend, sc.startup_state_timeout)
+    except BaseException:
+        _close_backend(backend, sc)  # the port is not left open by a refused start
+        raise
     if flippers0 is None:
-        return  # stopped while waiting
+        _close_backend(backend, sc)  # stopped while waiting
+        return
     core = DriverCore(limits_of(robot), sc.watchdog, flippers0)
     commands = LatestValue(clock)
     sub = ctx.session.declare_subscriber(ctx.keys.servo_command, commands.callback)
@@ -178,10 +190,7 @@ def _body(ctx: ServiceContext) -> None:
             backend.send(Targets(0.0, 0.0, last.flippers, watchdog=True))
         finally:
             sub.undeclare()
-            if sc.backend == "dynamixel":
-                backend.close(torque_off=sc.torque_off_on_exit)  # type: ignore[call-arg]
-            else:
-                backend.close()
+            _close_backend(backend, sc)
 
 
 def _args(p: argparse.ArgumentParser) -> None:

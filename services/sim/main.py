@@ -117,19 +117,16 @@ class Mocap:
 def _body(ctx: ServiceContext) -> None:
     sc = ctx.cfg.sim
     robot = load_robot(sc.robot)
-    world: World
     if ctx.cfg.time.source == "sim":
         # one loop steps the world and publishes (lockstep): no clock thread to keep free
         emap = sim_map(sc)
-        world, source, where = make_world(sc, emap, robot), emap.source, "in process"
-    else:
-        world = ProcessWorld(sc)  # its physics never holds the clock thread's interpreter
-        source, where = world.source, f"in its own process (pid {world.pid})"
+        _run(ctx, make_world(sc, emap, robot), robot, emap.source, "in process")
+        return
+    world = ProcessWorld(sc)  # its physics never holds the clock thread's interpreter
     try:
-        _run(ctx, world, robot, source, where)
+        _run(ctx, world, robot, world.source, f"in its own process (pid {world.pid})")
     finally:
-        if isinstance(world, ProcessWorld):
-            world.close()
+        world.close()
 
 
 def _run(ctx: ServiceContext, world: World, robot: RobotModel, source: str, where: str) -> None:

@@ -151,13 +151,17 @@ class ProcessWorld:
         )
         self._proc.start()
         child.close()
-        if not self._conn.poll(start_timeout):
+        try:
+            if not self._conn.poll(start_timeout):
+                raise WorldProcessError(f"the world's process did not start in {start_timeout:g} s")
+            reply = self._recv()
+            if reply[0] != "ready":
+                raise WorldProcessError(
+                    f"the world's process could not build the world: {reply[1]}"
+                )
+        except BaseException:
             self.close()
-            raise WorldProcessError(f"the world's process did not start in {start_timeout:g} s")
-        reply = self._recv()
-        if reply[0] != "ready":
-            self.close()
-            raise WorldProcessError(f"the world's process could not build the world: {reply[1]}")
+            raise
         self.source: str = reply[1]
         self._snap: _Snapshot = reply[2]
 
@@ -165,10 +169,11 @@ class ProcessWorld:
         try:
             return self._conn.recv()
         except (EOFError, OSError):
-            self._proc.join(timeout=1.0)
-            raise WorldProcessError(
-                f"the world's process died (exit code {self._proc.exitcode})"
-            ) from None
+            raise self._died() from None
+
+    def _died(self) -> WorldProcessError:
+        self._proc.join(timeout=1.0)
+        return WorldProcessError(f"the world's process died (exit code {self._proc.exitcode})")
 
     @property
     def pid(self) -> int | None:
@@ -201,7 +206,7 @@ class ProcessWorld:
         try:
             self._conn.send(("step", float(dt), float(track_left_cmd), float(track_right_cmd), fl))
         except (BrokenPipeError, OSError):
-            self._recv()  # raises, with the child's exit code
+            raise self._died() from None
         reply = self._recv()
         if reply[0] == "world_error":
             raise WorldError(reply[1])
