@@ -33,6 +33,9 @@ class Grid:
     _blocks: dict[int, FloatArray] = field(
         default_factory=dict, init=False, repr=False, compare=False
     )
+    _levels: dict[int, FloatArray] = field(
+        default_factory=dict, init=False, repr=False, compare=False
+    )
 
     def blocks(self, size: int = BLOCK) -> FloatArray:
         """``block_max`` of ``d``, computed on first use for each block size."""
@@ -40,6 +43,14 @@ class Grid:
         if b is None:
             b = block_max(self.d, size)
             self._blocks[size] = b
+        return b
+
+    def levels(self, size: int = BLOCK) -> FloatArray:
+        """``block_level`` of ``d``, computed on first use for each block size."""
+        b = self._levels.get(size)
+        if b is None:
+            b = block_level(self.d, size)
+            self._levels[size] = b
         return b
 
     def lookup(self, row: NDArray[np.intp], col: NDArray[np.intp]) -> FloatArray:
@@ -78,6 +89,32 @@ def block_max(d: FloatArray, size: int) -> FloatArray:
     cells.flags.writeable = False  # one array type, writable or not: one compilation
     block_max_kernel(cells, int(size), out)
     return out
+
+
+def block_level(d: FloatArray, size: int) -> FloatArray:
+    """The one height of each ``size`` x ``size`` block of cells (as ``block_max``'s blocks)
+    whose cells are all known, inside the grid and of exactly that height; NaN for the
+    others. A compiled loop (``shared.contact_kernels.block_level_kernel``)."""
+    from shared.contact_kernels import block_level_kernel
+
+    rows, cols = d.shape
+    out = np.empty((-(-rows // size), -(-cols // size)))
+    cells = np.ascontiguousarray(d, dtype=np.float64).view()
+    cells.flags.writeable = False
+    block_level_kernel(cells, int(size), out)
+    return out
+
+
+def block_level_numpy(d: FloatArray, size: int) -> FloatArray:
+    """``block_level`` with numpy: the reference the tests compare against."""
+    rows, cols = d.shape
+    br, bc = -(-rows // size), -(-cols // size)
+    pad = np.full((br * size, bc * size), np.nan)
+    pad[:rows, :cols] = d
+    blk = pad.reshape(br, size, bc, size)
+    first = blk[:, :1, :, :1]
+    same = (blk == first).all(axis=(1, 3))
+    return np.ascontiguousarray(np.where(same, first[:, 0, :, 0], np.nan), dtype=np.float64)
 
 
 def block_max_numpy(d: FloatArray, size: int) -> FloatArray:
@@ -227,9 +264,12 @@ def _closed_cell_max(
     return best, unknown, outside
 
 
-def segment_gaps(grid: Grid, a: FloatArray, b: FloatArray, eps: float) -> SegmentGaps:
+def segment_gaps(
+    grid: Grid, a: FloatArray, b: FloatArray, eps: float, block: int = BLOCK
+) -> SegmentGaps:
     """Minimum of z - D over whole segments a -> b (N, 3), exactly (see ``segment_gaps_numpy``,
-    the vectorised reference); a compiled loop over each segment's cells."""
+    the vectorised reference); a compiled loop over each segment's cells, or, where every
+    ``block`` x ``block`` block under a segment is level (``Grid.levels``), its closed form."""
     from shared.contact_kernels import segment_gaps_kernel
 
     a, b = _points(a), _points(b)
@@ -241,6 +281,9 @@ def segment_gaps(grid: Grid, a: FloatArray, b: FloatArray, eps: float) -> Segmen
     touch = np.empty(n, bool)
     segment_gaps_kernel(
         *_grid_args(grid),
+        grid.levels(block),
+        int(block),
+        True,
         a,
         b,
         float(eps),
@@ -264,7 +307,16 @@ def segments_clear(
     a, b = _points(a), _points(b)
     ok = np.empty(a.shape[0], bool)
     segments_clear_kernel(
-        *_grid_args(grid), grid.blocks(block), int(block), True, a, b, float(eps), float(tol), ok
+        *_grid_args(grid),
+        grid.blocks(block),
+        grid.levels(block),
+        int(block),
+        True,
+        a,
+        b,
+        float(eps),
+        float(tol),
+        ok,
     )
     return ok
 

@@ -259,11 +259,108 @@ def block_max_kernel(d: np.ndarray, size: int, out: np.ndarray) -> None:
 
 
 @njit(cache=True, nogil=True)
+def block_level_kernel(d: np.ndarray, size: int, out: np.ndarray) -> None:
+    """``shared.contact.block_level`` of the grid d (rows, cols) in blocks of size x size:
+    writes out (ceil(rows / size), ceil(cols / size)), the blocks' one height where all
+    their cells are known, inside the grid and of exactly that height, else NaN."""
+    rows, cols = d.shape
+    brows, bcols = out.shape
+    for i in range(brows):
+        for j in range(bcols):
+            past_edge = (i + 1) * size > rows or (j + 1) * size > cols
+            if past_edge:
+                out[i, j] = np.nan
+                continue
+            v = d[i * size, j * size]
+            for r in range(i * size, (i + 1) * size):
+                for c in range(j * size, (j + 1) * size):
+                    if not d[r, c] == v:  # NaN never equals
+                        v = np.nan
+                        break
+                if math.isnan(v):
+                    break
+            out[i, j] = v
+
+
+@njit(cache=True, inline="always")
+def _level_under(
+    level: np.ndarray,
+    bs: int,
+    ax: float,
+    ay: float,
+    bx: float,
+    by: float,
+    ox: float,
+    oy: float,
+    h: float,
+) -> float:
+    """The one height of every cell within one cell of the segment's bounding box, when the
+    blocks of ``level`` (``block_level_kernel``) covering it all hold that height; else NaN.
+    Every cell a walk along the segment visits, end points' closed squares included, lies in
+    that box."""
+    brows, bcols = level.shape
+    c_lo = int(np.floor((min(ax, bx) - ox) / h)) - 1
+    c_hi = int(np.ceil((max(ax, bx) - ox) / h)) + 1
+    r_lo = int(np.floor((min(ay, by) - oy) / h)) - 1
+    r_hi = int(np.ceil((max(ay, by) - oy) / h)) + 1
+    if c_lo < 0 or r_lo < 0:
+        return np.nan
+    if r_hi // bs >= brows or c_hi // bs >= bcols:
+        return np.nan
+    v = level[r_lo // bs, c_lo // bs]
+    if math.isnan(v):
+        return np.nan
+    for br in range(r_lo // bs, r_hi // bs + 1):
+        for bc in range(c_lo // bs, c_hi // bs + 1):
+            if not level[br, bc] == v:
+                return np.nan
+    return v
+
+
+@njit(cache=True, inline="always")
+def _level_segment_gap(
+    ax: float, ay: float, az: float, bx: float, by: float, bz: float, dv: float, eps: float
+) -> tuple[float, float, float, float, float]:
+    """``_segment_gap`` of a non-vertical segment over cells all of height ``dv`` (none
+    unknown or outside), without the walk: z is linear along the segment, so the walk's
+    minimum is at its first or last point or at b itself, and the touching points (z <= dv +
+    eps) are one interval, from an end to where z crosses dv + eps. The gap is the walk's to
+    the bit (the walk's z values lie between those of its first and last points); the
+    crossing is the exact one, where the walk interpolates it within its cell (the two
+    differ by rounding, ~1e-16 m). Returns the gap, the first and last touching parameters
+    (inf, -inf when none) and the unit horizontal direction (dx, dy)."""
+    hx, hy = bx - ax, by - ay
+    length = np.hypot(hx, hy)
+    dx, dy = hx / length, hy / length
+    slope = (bz - az) / length
+    z_end = az + slope * length  # the walk's z at its last point
+    gap = min(min(az, z_end) - dv, bz - dv)
+    thr = dv + eps
+    t_first = np.inf
+    t_last = -np.inf
+    in_a = az <= thr
+    if in_a:
+        t_first = 0.0
+        t_last = 0.0
+    if z_end <= thr or bz <= thr:
+        t_first = min(t_first, length)
+        t_last = length
+    if in_a != (z_end <= thr):
+        t_c = min(max((thr - az) / slope, 0.0), length)
+        t_first = min(t_first, t_c)
+        t_last = max(t_last, t_c)
+    return gap, t_first, t_last, dx, dy
+
+
+@njit(cache=True, nogil=True)
 def segment_gaps_kernel(
     d: np.ndarray,
     h: float,
     ox: float,
     oy: float,
+    level: np.ndarray,
+    bs: int,
+    shortcut: bool,
     a: np.ndarray,
     b: np.ndarray,
     eps: float,
@@ -274,13 +371,27 @@ def segment_gaps_kernel(
     touch: np.ndarray,
 ) -> None:
     """``shared.contact.segment_gaps`` for segments a -> b (N, 3); writes the outputs
-    min_gap (N,), unknown (N,), outside (N,), touch_xy (N, 2, 2) and touch (N,)."""
+    min_gap (N,), unknown (N,), outside (N,), touch_xy (N, 2, 2) and touch (N,).
+
+    ``level`` holds each bs x bs block's one height (``block_level_kernel``; NaN where its
+    cells differ): a segment over level blocks only is evaluated without its walk
+    (``_level_segment_gap``), the others cell by cell; ``shortcut`` False walks every
+    segment (the tests' reference)."""
     n = a.shape[0]
     for i in range(n):
         ax, ay, az = a[i, 0], a[i, 1], a[i, 2]
-        gap, unk, out, t_first, t_last, dx, dy = _segment_gap(
-            d, h, ox, oy, ax, ay, az, b[i, 0], b[i, 1], b[i, 2], eps
-        )
+        bx, by, bz = b[i, 0], b[i, 1], b[i, 2]
+        dv = np.nan
+        if shortcut and np.hypot(bx - ax, by - ay) >= 1e-12:
+            dv = _level_under(level, bs, ax, ay, bx, by, ox, oy, h)
+        if math.isnan(dv):
+            gap, unk, out, t_first, t_last, dx, dy = _segment_gap(
+                d, h, ox, oy, ax, ay, az, bx, by, bz, eps
+            )
+        else:
+            gap, t_first, t_last, dx, dy = _level_segment_gap(ax, ay, az, bx, by, bz, dv, eps)
+            unk = False
+            out = False
         min_gap[i] = gap
         unknown[i] = unk
         outside[i] = out
@@ -305,6 +416,7 @@ def segments_clear_kernel(
     ox: float,
     oy: float,
     bmax: np.ndarray,
+    level: np.ndarray,
     bs: int,
     prune: bool,
     a: np.ndarray,
@@ -321,8 +433,8 @@ def segments_clear_kernel(
     else each piece of it of at most one block's length, is clear for certain when its lowest
     end is at least tol + 1e-9 above the highest block under its cells (one cell to spare on
     each side), all inside the grid. Only segments not shown clear so are evaluated exactly
-    (as ``segment_gaps_kernel``), so ``ok`` is the same either way; ``prune`` False
-    evaluates every segment (the tests' reference)."""
+    (as ``segment_gaps_kernel``, over level blocks (``level``) without the walk), so ``ok``
+    is the same either way; ``prune`` False walks every segment (the tests' reference)."""
     rows, cols = d.shape
     brows, bcols = bmax.shape
     n = a.shape[0]
@@ -360,6 +472,12 @@ def segments_clear_kernel(
         if sure:
             ok[i] = True
             continue
+        if prune and np.hypot(bx - ax, by - ay) >= 1e-12:
+            dv = _level_under(level, bs, ax, ay, bx, by, ox, oy, h)
+            if not math.isnan(dv):
+                gap, _, _, _, _ = _level_segment_gap(ax, ay, az, bx, by, bz, dv, eps)
+                ok[i] = not gap < -tol
+                continue
         gap, unk, out, _, _, _, _ = _segment_gap(d, h, ox, oy, ax, ay, az, bx, by, bz, eps)
         ok[i] = not (gap < -tol or unk or out)
 

@@ -14,6 +14,8 @@ from shared.contact import (
     Grid,
     _grid_args,
     _points,
+    block_level,
+    block_level_numpy,
     block_max,
     roll_first_contact,
     roll_first_contact_numpy,
@@ -27,6 +29,7 @@ from shared.contact import (
 )
 from shared.contact_kernels import (
     roll_first_contact_kernel,
+    segment_gaps_kernel,
     segments_clear_kernel,
     tilted_first_contact_kernel,
     vertical_candidates_kernel,
@@ -73,6 +76,93 @@ def test_segment_gaps_kernel_equals_numpy(seed: int) -> None:
     _same(ref.touch_xy, got.touch_xy, 1e-12)
     for name in ("unknown", "outside", "touch"):
         assert (getattr(ref, name) == getattr(got, name)).all(), name
+
+
+def _plateaus(rng: np.random.Generator) -> Grid:
+    """Terrain of level plateaus (whole blocks and more of one height, as the inflated map of
+    flat ground and block tops), a ramp between two of them, and a few unknown cells."""
+    h = 0.003
+    d = np.full((64, 80), 0.035)
+    d[:, 40:] = 0.095  # a step up along x
+    d[20:44, 16:30] = 0.06  # a box
+    d[:, 30:40] = np.linspace(0.035, 0.095, 10)[None, :]  # a ramp up to the step
+    d[50:53, 60:62] = np.nan
+    d[rng.integers(0, 64, 5), rng.integers(0, 80, 5)] += 0.001  # a few bumps
+    return Grid(d, h, (float(rng.uniform(-0.1, 0.1)), float(rng.uniform(-0.1, 0.1))))
+
+
+def _plateau_segments(rng: np.random.Generator, g: Grid, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Segments over a plateau grid: resting on it, just above and below, tilted so that
+    z crosses D + eps, along the axes, vertical, off the map."""
+    h = g.resolution
+    rows, cols = g.d.shape
+    a = np.column_stack(
+        [
+            g.origin[0] + rng.uniform(-2, cols + 2, n) * h,
+            g.origin[1] + rng.uniform(-2, rows + 2, n) * h,
+            np.zeros(n),
+        ]
+    )
+    length = rng.uniform(0.0, 0.15, n)
+    ang = rng.uniform(-np.pi, np.pi, n)
+    ang[: n // 4] = rng.choice([0.0, np.pi / 2, np.pi, -np.pi / 2], n // 4)  # along the axes
+    b = a + np.column_stack([length * np.cos(ang), length * np.sin(ang), np.zeros(n)])
+    b[n // 4 : n // 4 + 10, :2] = a[n // 4 : n // 4 + 10, :2]  # vertical
+    base = g.at(a[:, 0], a[:, 1])
+    base = np.where(np.isnan(base), 0.035, base)
+    a[:, 2] = base + rng.choice([0.0, 0.0, 1e-12, -1e-12, 0.002, -0.002, 0.004, 0.01], n)
+    b[:, 2] = a[:, 2] + rng.choice([0.0, 0.0, 0.003, -0.003, 0.02, -0.02], n) * rng.random(n)
+    return a, b
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_segment_gaps_level_blocks_equal_numpy(seed: int) -> None:
+    """Over level plateaus, where most segments take the closed form (``Grid.levels``),
+    ``segment_gaps`` still equals the numpy reference's walk: the gaps and the touching
+    points within 1e-12 m, the flags exactly; and the closed form is what is taken there:
+    level heights falsified by 1 mm change the gaps."""
+    rng = np.random.default_rng(900 + seed)
+    g = _plateaus(rng)
+    a, b = _plateau_segments(rng, g, 600)
+    ref = segment_gaps_numpy(g, a, b, 0.005)
+    got = segment_gaps(g, a, b, 0.005)
+    _same(ref.min_gap, got.min_gap, 1e-12)
+    _same(ref.touch_xy, got.touch_xy, 1e-12)
+    for name in ("unknown", "outside", "touch"):
+        assert (getattr(ref, name) == getattr(got, name)).all(), name
+    assert got.touch.any() and not got.touch.all()
+    assert (got.min_gap < 0).any() and (got.min_gap > 0).any()
+    n = a.shape[0]
+    outs = (
+        np.empty(n),
+        np.empty(n, bool),
+        np.empty(n, bool),
+        np.empty((n, 2, 2)),
+        np.empty(n, bool),
+    )
+    segment_gaps_kernel(
+        *_grid_args(g), g.levels() + 0.001, 8, True, _points(a), _points(b), 0.005, *outs
+    )
+    assert not np.allclose(outs[0], got.min_gap)
+
+
+def test_block_level_equals_brute_force() -> None:
+    """The compiled block levels equal numpy's and the brute force: level, uneven, unknown
+    and past-the-edge blocks, sizes that do and do not divide."""
+    rng = np.random.default_rng(8)
+    d = np.round(rng.uniform(0.0, 0.1, (37, 50)), 1)
+    d[:16, :24] = 0.05
+    d[3, 3] = np.nan
+    d[20:, 30:] = -np.inf
+    for size in (1, 3, 8, 64):
+        got = block_level(d, size)
+        np.testing.assert_array_equal(got, block_level_numpy(d, size))
+        for i in range(got.shape[0]):
+            for j in range(got.shape[1]):
+                cells = d[i * size : (i + 1) * size, j * size : (j + 1) * size]
+                level = cells.shape == (size, size) and bool((cells == cells.flat[0]).all())
+                assert (got[i, j] == cells.flat[0]) if level else np.isnan(got[i, j])
+    assert np.isfinite(block_level(d, 8)).any()
 
 
 @pytest.mark.parametrize("seed", range(8))
@@ -319,7 +409,16 @@ def test_segments_clear_equals_segment_gaps(seed: int, block: int) -> None:
     got = segments_clear(g, a, b, eps, tol, block=block)
     every = np.empty(n, bool)
     segments_clear_kernel(
-        *_grid_args(g), g.blocks(block), block, False, _points(a), _points(b), eps, tol, every
+        *_grid_args(g),
+        g.blocks(block),
+        g.levels(block),
+        block,
+        False,
+        _points(a),
+        _points(b),
+        eps,
+        tol,
+        every,
     )
     assert np.array_equal(ref, got)
     assert np.array_equal(every, got)
@@ -330,7 +429,16 @@ def test_segments_clear_equals_segment_gaps(seed: int, block: int) -> None:
     # are not
     low = np.empty(n, bool)
     segments_clear_kernel(
-        *_grid_args(g), g.blocks(block) - 0.01, block, True, _points(a), _points(b), eps, tol, low
+        *_grid_args(g),
+        g.blocks(block) - 0.01,
+        g.levels(block),
+        block,
+        True,
+        _points(a),
+        _points(b),
+        eps,
+        tol,
+        low,
     )
     assert not np.array_equal(low, got)
 
