@@ -305,9 +305,38 @@ class Checker:
         return owner, qa[owner] + t * (qb[owner] - qa[owner])
 
     def body_segments(self, q: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """The segments a -> b (N * S, 3) of every part of configurations q, as ``parts``
-        evaluates them, S per configuration: left and right track, the belly's lines, then
-        the flippers alpha_l, alpha_r, beta_l, beta_r."""
+        """The segments a -> b (N * S, 3) of every part of configurations q (N, NQ), as
+        ``parts`` evaluates them, S per configuration: left and right track, the belly's
+        lines, then the flippers alpha_l, alpha_r, beta_l, beta_r. A compiled loop
+        (``shared.body_kernels``) on numpy's rotations and flipper cosines and sines: the
+        segments of ``body_segments_numpy`` to the bit."""
+        from shared.body_kernels import body_segments_kernel
+
+        q = np.asarray(q, np.float64).reshape(-1, q.shape[-1])
+        g = self.robot.geometry
+        rot = np.ascontiguousarray(rotation(q[:, YAW], q[:, PITCH], q[:, ROLL]))
+        fl = q[:, list(FLIPPERS)]
+        per = 2 + self.belly_b.size + 4
+        a = np.empty((q.shape[0] * per, 3))
+        b = np.empty((q.shape[0] * per, 3))
+        body_segments_kernel(
+            np.ascontiguousarray(q[:, OX : OZ + 1]),
+            rot,
+            np.ascontiguousarray(np.cos(fl)),
+            np.ascontiguousarray(np.sin(fl)),
+            0.5 * g.track_separation,
+            g.base_length,
+            g.front_flipper_length,
+            g.rear_flipper_length,
+            np.ascontiguousarray(self.belly_b, np.float64),
+            a,
+            b,
+        )
+        return a, b
+
+    def body_segments_numpy(self, q: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """``body_segments`` with numpy (``skeleton`` and ``flipper_segment``): the reference
+        the tests compare against."""
         sk = skeleton(q, self.robot)
         bb = self.belly_b[None, :, None]
         starts = [sk.l2[:, None], sk.r2[:, None], sk.l2[:, None, :] + bb * (sk.r2 - sk.l2)[:, None]]

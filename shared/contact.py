@@ -727,4 +727,11 @@ def warm_up() -> float:
 
     flipper_variants_kernel(np.zeros((1, 4, 1)), np.ones((1, 4, 1), bool), np.empty((1, 4)), yes)
     tiled_order_kernel(none, np.array([0, 1], np.intp), 1, np.empty(1, np.intp))
+    from shared.body_kernels import body_segments_kernel
+
+    seg = np.empty((7, 3))
+    body_segments_kernel(
+        np.zeros((1, 3)), np.eye(3)[None], np.ones((1, 4)), np.zeros((1, 4)),
+        0.05, 0.1, 0.1, 0.1, np.array([0.5]), seg, seg.copy(),
+    )  # fmt: skip
     return time.perf_counter() - t0

@@ -274,7 +274,7 @@ def block_level_kernel(d: np.ndarray, size: int, out: np.ndarray) -> None:
             v = d[i * size, j * size]
             for r in range(i * size, (i + 1) * size):
                 for c in range(j * size, (j + 1) * size):
-                    if not d[r, c] == v:  # NaN never equals
+                    if d[r, c] != v:  # NaN differs from everything
                         v = np.nan
                         break
                 if math.isnan(v):
@@ -312,7 +312,7 @@ def _level_under(
         return np.nan
     for br in range(r_lo // bs, r_hi // bs + 1):
         for bc in range(c_lo // bs, c_hi // bs + 1):
-            if not level[br, bc] == v:
+            if level[br, bc] != v:
                 return np.nan
     return v
 

@@ -1,0 +1,52 @@
+"""The compiled body segments (``shared.body_kernels``) against ``Checker.body_segments_numpy``
+bit for bit: seeded random configurations of any attitude and flipper angles, batches of
+several sizes (numpy's vectorised loops treat an array's tail apart), and the robot's own
+geometry as well as another."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from shared.checks import Checker
+from shared.contact import Grid
+from shared.kinematics import NQ
+from shared.planner_config import PlannerConfig
+from shared.robot import RobotModel, load_robot
+
+
+def _checker(robot: RobotModel, resolution: float) -> Checker:
+    return Checker(Grid(np.zeros((10, 10)), resolution, (0.0, 0.0)), robot, PlannerConfig())
+
+
+def _configurations(rng: np.random.Generator, n: int) -> np.ndarray:
+    q = np.empty((n, NQ))
+    q[:, :3] = rng.uniform(-2.0, 2.0, (n, 3))
+    q[:, 3:6] = rng.uniform(-np.pi, np.pi, (n, 3))
+    q[:, 6:] = rng.uniform(-2.0, 2.0, (n, 4))
+    q[: n // 4, 4:6] = 0.0  # level poses
+    return q
+
+
+@pytest.mark.parametrize("n", [1, 3, 8, 17, 301])
+@pytest.mark.parametrize("resolution", [0.003, 0.01])
+def test_body_segments_equal_numpy_bit_for_bit(n: int, resolution: float) -> None:
+    rng = np.random.default_rng(n * 31 + int(resolution * 1000))
+    robot = load_robot()
+    other = robot.model_copy(
+        update={
+            "geometry": robot.geometry.model_copy(
+                update={"base_length": 0.31, "track_separation": 0.23, "rear_flipper_length": 0.2}
+            )
+        }
+    )
+    for model in (robot, other):
+        ck = _checker(model, resolution)
+        q = _configurations(rng, n)
+        a, b = ck.body_segments(q)
+        ra, rb = ck.body_segments_numpy(q)
+        per = 2 + ck.belly_b.size + 4
+        assert a.shape == ra.shape == (n * per, 3)
+        assert np.array_equal(a, ra) and np.array_equal(b, rb)
+        # and they are the body: the left track from S_l2, 0.5 * separation left of O
+        assert np.allclose(np.linalg.norm(b[::per] - a[::per], axis=1), model.geometry.base_length)
