@@ -29,7 +29,13 @@ from shared.checks import (
     first_failure,
     margins_from_parts,
 )
-from shared.contact import Grid, roll_first_contact, tilted_first_contact, vertical_first_contact
+from shared.contact import (
+    Grid,
+    roll_first_contact,
+    segment_gaps,
+    tilted_first_contact,
+    vertical_first_contact,
+)
 from shared.elevation import ElevationMap
 from shared.kinematics import (
     ALPHA_L,
@@ -424,8 +430,9 @@ class Planner:
         fail = np.zeros(m, np.int16)
         xb = np.column_stack([np.cos(pitch) * ctx.d[0], np.cos(pitch) * ctx.d[1], -np.sin(pitch)])
         p2 = np.stack([np.full(m, ph[0]), np.full(m, ph[1]), z], axis=1)
-        track = self.checker.part(p2, p2 + g.base_length * xb)
-        fail = np.where(track.clearance < -cfg.tol, CODE["clearance"], fail)
+        # the track's clearance alone (its touching points and flags are not used here)
+        track = segment_gaps(self.grid, p2, p2 + g.base_length * xb, cfg.eps)
+        fail = np.where(track.min_gap < -cfg.tol, CODE["clearance"], fail)
         reach = max(g.front_flipper_length, g.rear_flipper_length) + cfg.eps
         fail = np.where((fail == 0) & (z - d_p > reach), CODE["support"], fail)
         if prev is not None:
