@@ -168,13 +168,18 @@ def ground_intervals(
 
 
 def vertical_first_contact(
-    grid: Grid, pivots: FloatArray, direction: FloatArray, length: float, eps_u: float
+    grid: Grid,
+    pivots: FloatArray,
+    direction: FloatArray,
+    length: float | FloatArray,
+    eps_u: float,
 ) -> FloatArray:
     """The elevation of first contact (see ``vertical_first_contact_numpy``, the vectorised
     reference, for the definition): a compiled walk over each pivot's cells
     (``shared.contact_kernels.vertical_candidates_kernel``) keeps the few cells whose angle
     is within 1e-9 rad of the largest, and numpy's arctan2 / arccos, the reference's own,
-    take the largest of those, so the result is the reference's to the last bit."""
+    take the largest of those, so the result is the reference's to the last bit. ``length``:
+    one for every pivot, or one per pivot (N,)."""
     from shared.contact_kernels import VERTICAL_SLOTS, vertical_candidates_kernel
 
     p = _points(pivots)
@@ -182,13 +187,14 @@ def vertical_first_contact(
     if n == 0:
         return np.zeros(0)
     d = _owned(np.asarray(direction, np.float64).reshape(-1, 2), (n, 2))
-    n_lines = int(np.ceil(float(length) / grid.resolution)) + 2
+    lengths = _owned(np.asarray(length, np.float64).reshape(-1), (n,))
+    n_lines = int(np.ceil(float(lengths.max()) / grid.resolution)) + 2
     kind = np.empty((n, VERTICAL_SLOTS), np.int8)
     ys = np.empty((n, VERTICAL_SLOTS))
     xs = np.empty((n, VERTICAL_SLOTS))
     overflow = np.empty(n, bool)
     vertical_candidates_kernel(
-        *_grid_args(grid), p, d, float(eps_u), float(length), n_lines, kind, ys, xs, overflow
+        *_grid_args(grid), p, d, float(eps_u), lengths, n_lines, kind, ys, xs, overflow
     )
     vals = np.full((n, VERTICAL_SLOTS), -np.inf)
     k1, k2 = kind == 1, kind == 2
@@ -197,7 +203,9 @@ def vertical_first_contact(
     vals[kind == 3] = 0.0
     out = np.asarray(vals.max(axis=1, initial=-np.inf), dtype=np.float64)
     if overflow.any():
-        out[overflow] = vertical_first_contact_numpy(grid, p[overflow], d[overflow], length, eps_u)
+        for ln in np.unique(lengths[overflow]):  # the reference takes one length per call
+            m = overflow & (lengths == ln)
+            out[m] = vertical_first_contact_numpy(grid, p[m], d[m], float(ln), eps_u)
     return out
 
 

@@ -1047,7 +1047,7 @@ def vertical_candidates_kernel(
     p: np.ndarray,
     direction: np.ndarray,
     t_lo: float,
-    length: float,
+    lengths: np.ndarray,
     n_lines: int,
     kind: np.ndarray,
     ys: np.ndarray,
@@ -1062,13 +1062,15 @@ def vertical_candidates_kernel(
     differ from the C library's in the last bit, then decide between them
     (``shared.contact.vertical_first_contact``), so that the result is the reference's.
 
-    p: (N, 3) pivots, direction: (N, 2) unit vectors, the ground track (t_lo, length];
-    ``n_lines`` crossings per axis, as the reference has them. Writes kind (N, S) (0 = empty
-    slot), ys (N, S), xs (N, S) and overflow (N,): more than S candidates near the largest
-    (the caller uses the reference for those pivots)."""
+    p: (N, 3) pivots, direction: (N, 2) unit vectors, the ground tracks (t_lo, lengths]
+    (N,); ``n_lines`` crossings per axis, as the reference has them for the longest (more
+    than a track needs change nothing: crossings past its end are not reached). Writes
+    kind (N, S) (0 = empty slot), ys (N, S), xs (N, S) and overflow (N,): more than S
+    candidates near the largest (the caller uses the reference for those pivots)."""
     n = p.shape[0]
-    ll = length * length
     for i in range(n):
+        length = lengths[i]
+        ll = length * length
         for s in range(kind.shape[1]):
             kind[i, s] = 0
         overflow[i] = False

@@ -360,10 +360,12 @@ class Planner:
             if z.size == 0:
                 continue
             piv = np.column_stack([np.full(z.size, ph[0]), np.full(z.size, ph[1]), z])
-            g1 = vertical_first_contact(self.grid, piv, ctx.d, g.base_length, self.eps_u)
-            g2 = vertical_first_contact(
-                self.grid, piv, ctx.d, g.base_length + g.front_flipper_length, self.eps_u
+            # S2-S1 and S2-S1-S0 held straight, in one call
+            reach = np.repeat([g.base_length, g.base_length + g.front_flipper_length], z.size)
+            g12 = vertical_first_contact(
+                self.grid, np.concatenate([piv, piv]), ctx.d, reach, self.eps_u
             )
+            g1, g2 = g12[: z.size], g12[z.size :]
             # per height: its contact pitches and those near the previous ones, deduplicated
             per_z = []
             for i in range(z.size):

@@ -497,7 +497,16 @@ def test_vertical_candidates_kernel_keeps_the_largest() -> None:
     overflow = np.empty(1, bool)
     n_lines = int(np.ceil(0.135 / 0.005)) + 2
     vertical_candidates_kernel(
-        *_grid_args(g), _points(p), d.copy(), 0.005, 0.135, n_lines, kind, ys, xs, overflow
+        *_grid_args(g),
+        _points(p),
+        d.copy(),
+        0.005,
+        np.full(1, 0.135),
+        n_lines,
+        kind,
+        ys,
+        xs,
+        overflow,
     )
     assert not overflow[0] and kind[0, 0] == 1
     want = vertical_first_contact_numpy(g, p, d, 0.135, 0.005)[0]
@@ -515,7 +524,9 @@ def test_vertical_candidates_kernel_level_ground_is_one_candidate() -> None:
     ys, xs = np.empty((2, 2)), np.empty((2, 2))
     overflow = np.empty(2, bool)
     n_lines = int(np.ceil(0.135 / 0.005)) + 2
-    vertical_candidates_kernel(*_grid_args(g), p, d, 0.005, 0.135, n_lines, kind, ys, xs, overflow)
+    vertical_candidates_kernel(
+        *_grid_args(g), p, d, 0.005, np.full(2, 0.135), n_lines, kind, ys, xs, overflow
+    )
     assert not overflow.any()
     assert (kind[:, 0] == 3).all() and (kind[:, 1] == 0).all()
     ref = vertical_first_contact_numpy(g, p, d, 0.135, 0.005)
