@@ -573,8 +573,13 @@ def _tilted_cell(
                 break
         if not cand[q]:
             continue
-        x = np.arctan2(py[q], px[q]) - centre
-        r = np.arctan2(np.sin(x), np.cos(x))
+        r = np.arctan2(py[q], px[q]) - centre
+        # into (-pi, pi] (what arctan2(sin r, cos r) gives, to rounding, without its three
+        # transcendental calls)
+        while r > np.pi:
+            r -= 2.0 * np.pi
+        while r <= -np.pi:
+            r += 2.0 * np.pi
         rel[q] = r
         any_c = True
         rmax = max(rmax, r)
