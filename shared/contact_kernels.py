@@ -889,6 +889,8 @@ def roll_first_contact_kernel(
         slack = width * abs(uz) + h
         up = upper[i]
         flat = abs(uz) < 1e-12
+        inv_nz = 1.0 / nz
+        inv_uz = 1.0 / uz if not flat else 0.0
         # the columns each row may keep (as the plain row by row scan visits them)
         for dr in range(-w, w + 1):
             yc = oy + (r0 + dr) * h - pyi
@@ -965,15 +967,15 @@ def roll_first_contact_kernel(
                         a0 = lx * ux + ly * uy
                         n0 = lx * nx + ly * ny
                         m = np.sqrt(max(width * width - vt * vt, 0.0))
-                        z_hi = min(dz, (m - n0) / nz)
-                        z_lo = (-m - n0) / nz
+                        z_hi = min(dz, (m - n0) * inv_nz)
+                        z_lo = (-m - n0) * inv_nz
                         if flat:
                             a_ok = a0 >= 0 and a0 <= base_length
                             za_lo = -np.inf if a_ok else np.inf
                             za_hi = np.inf if a_ok else -np.inf
                         else:
-                            za1 = (0.0 - a0) / uz
-                            za2 = (base_length - a0) / uz
+                            za1 = (0.0 - a0) * inv_uz
+                            za2 = (base_length - a0) * inv_uz
                             za_lo = min(za1, za2)
                             za_hi = max(za1, za2)
                         top = min(z_hi, za_hi)
