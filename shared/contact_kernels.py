@@ -483,17 +483,29 @@ def segments_clear_kernel(
 
 
 @njit(cache=True, inline="always")
-def _tilted_normals(a_0: np.ndarray, a_1: np.ndarray, det: np.ndarray, an: np.ndarray) -> None:
+def _tilted_normals(
+    a_0: np.ndarray, a_1: np.ndarray, det: np.ndarray, idet: np.ndarray, unit: np.ndarray
+) -> None:
     """The cell-independent terms of ``_tilted_cell``: writes det (10,), the determinants of
-    the half-plane normals (a_0, a_1) (5,) pair by pair (ii < jj), and an (5,), their
-    lengths."""
+    the half-plane normals (a_0, a_1) (5,) pair by pair (ii < jj), idet (10,) their
+    reciprocals, and unit (5, 3): each normal divided by its length, and the length itself
+    (0 for a normal of (nearly) zero length: no circle crossings)."""
     m = 0
     for ii in range(5):
         for jj in range(ii + 1, 5):
             det[m] = a_0[ii] * a_1[jj] - a_1[ii] * a_0[jj]
+            idet[m] = 1.0 / det[m] if abs(det[m]) > 1e-12 else 0.0
             m += 1
     for ii in range(5):
-        an[ii] = np.hypot(a_0[ii], a_1[ii])
+        ni = np.hypot(a_0[ii], a_1[ii])
+        if ni > 1e-12:
+            unit[ii, 0] = a_0[ii] / ni
+            unit[ii, 1] = a_1[ii] / ni
+            unit[ii, 2] = ni
+        else:
+            unit[ii, 0] = 0.0
+            unit[ii, 1] = 0.0
+            unit[ii, 2] = 0.0
 
 
 @njit(cache=True, inline="always")
@@ -508,7 +520,8 @@ def _tilted_cell(
     a_0: np.ndarray,
     a_1: np.ndarray,
     det: np.ndarray,
-    an: np.ndarray,
+    idet: np.ndarray,
+    unit: np.ndarray,
     bb: np.ndarray,
     px: np.ndarray,
     py: np.ndarray,
@@ -519,9 +532,10 @@ def _tilted_cell(
     sides hx, hy and top dd, cut by the plane whose half-plane normals are a_0, a_1, within
     the disc of squared radius ll: whether any vertex is in it, and the vertices' largest and
     smallest angle relative to ``centre`` (made continuous when they straddle the back),
-    and whether they did straddle. ``det`` (10,) and ``an`` (5,) are the normals' pairwise
-    determinants and lengths (``_tilted_normals``: they do not depend on the cell); bb, px,
-    py, cand, rel are scratch."""
+    and whether they did straddle. ``det``, ``idet`` (10,) and ``unit`` (5, 3) are the
+    normals' pairwise determinants, their reciprocals and the unit normals with their
+    lengths (``_tilted_normals``: they do not depend on the cell); bb, px, py, cand, rel are
+    scratch."""
     tol = 1e-9
     bb[0] = hx - cx
     bb[1] = cx + hx
@@ -531,10 +545,9 @@ def _tilted_cell(
     m = 0
     for ii in range(5):
         for jj in range(ii + 1, 5):
-            dt = det[m]
-            if abs(dt) > 1e-12:
-                vx = (bb[ii] * a_1[jj] - bb[jj] * a_1[ii]) / dt
-                vy = (a_0[ii] * bb[jj] - a_0[jj] * bb[ii]) / dt
+            if abs(det[m]) > 1e-12:
+                vx = (bb[ii] * a_1[jj] - bb[jj] * a_1[ii]) * idet[m]
+                vy = (a_0[ii] * bb[jj] - a_0[jj] * bb[ii]) * idet[m]
                 px[m] = vx
                 py[m] = vy
                 cand[m] = vx * vx + vy * vy <= ll * (1 + 1e-12)
@@ -544,14 +557,14 @@ def _tilted_cell(
                 cand[m] = False
             m += 1
     for ii in range(5):
-        ni = an[ii]
+        ni = unit[ii, 2]
         if ni > 1e-12:
             d0 = bb[ii] / ni
-            x0 = a_0[ii] / ni * d0
-            y0 = a_1[ii] / ni * d0
+            x0 = unit[ii, 0] * d0
+            y0 = unit[ii, 1] * d0
             rr = ll - d0 * d0
             sq = np.sqrt(max(rr, 0.0))
-            tx, ty = -a_1[ii] / ni, a_0[ii] / ni
+            tx, ty = -unit[ii, 1], unit[ii, 0]
             px[10 + ii] = x0 + sq * tx
             py[10 + ii] = y0 + sq * ty
             px[15 + ii] = x0 - sq * tx
@@ -637,7 +650,8 @@ def tilted_first_contact_kernel(
     a_0 = np.empty(5)
     a_1 = np.empty(5)
     det = np.empty(10)
-    an = np.empty(5)
+    idet = np.empty(10)
+    unit = np.empty((5, 3))
     bb = np.empty(5)
     px = np.empty(20)
     py = np.empty(20)
@@ -674,7 +688,7 @@ def tilted_first_contact_kernel(
         a_0[2], a_1[2] = -a1y, -a2y
         a_0[3], a_1[3] = a1y, a2y
         a_0[4], a_1[4] = a1z, a2z
-        _tilted_normals(a_0, a_1, det, an)
+        _tilted_normals(a_0, a_1, det, idet, unit)
         # the prefilter's octagon, per row: only columns it may keep are visited
         for dr in range(-w, w + 1):
             cy = oy + (r0 + dr) * h - pyi
@@ -716,7 +730,8 @@ def tilted_first_contact_kernel(
                         a_0,
                         a_1,
                         det,
-                        an,
+                        idet,
+                        unit,
                         bb,
                         px,
                         py,
@@ -769,7 +784,23 @@ def tilted_first_contact_kernel(
                         continue
                     dd = _lookup(d, row, col) - pzi
                     any_c, rmax, rmin, _ = _tilted_cell(
-                        cx, cy, half, half, dd, ll, centre, a_0, a_1, det, an, bb, px, py, cand, rel
+                        cx,
+                        cy,
+                        half,
+                        half,
+                        dd,
+                        ll,
+                        centre,
+                        a_0,
+                        a_1,
+                        det,
+                        idet,
+                        unit,
+                        bb,
+                        px,
+                        py,
+                        cand,
+                        rel,
                     )
                     if not any_c:
                         continue
