@@ -57,18 +57,6 @@ def _crossing(
 
 
 @njit(cache=True, inline="always")
-def _crossing_r(
-    c0: float, sgn: float, inv_comp: float, k: int, pos: float, org: float, h: float
-) -> float:
-    """``_crossing`` by the reciprocal ``inv_comp`` of comp (0: no crossings): a product in
-    place of the division, for the segment walks (to rounding the same crossings)."""
-    if inv_comp == 0.0:
-        return np.inf
-    line = org + (c0 + sgn * k) * h
-    return (line - pos) * inv_comp
-
-
-@njit(cache=True, inline="always")
 def _restrict(
     lo: float, hi: float, c: float, rest: float, a: float, b: float
 ) -> tuple[float, float]:
@@ -124,12 +112,9 @@ def _segment_gap(
     zmin_ab = min(az, bz)
     cx0, sx, cmx = _first_crossing(ax, dx, ox, h)
     cy0, sy, cmy = _first_crossing(ay, dy, oy, h)
-    icx = 1.0 / cmx if cmx != 0.0 else 0.0
-    icy = 1.0 / cmy if cmy != 0.0 else 0.0
-    ih = 1.0 / h
     kx, ky = 0, 0
-    tx = _crossing_r(cx0, sx, icx, kx, ax, ox, h)
-    ty = _crossing_r(cy0, sy, icy, ky, ay, oy, h)
+    tx = _crossing(cx0, sx, cmx, kx, ax, ox, h)
+    ty = _crossing(cy0, sy, cmy, ky, ay, oy, h)
     gap = np.inf
     unk = False
     out = False
@@ -141,11 +126,11 @@ def _segment_gap(
         if tx <= ty:
             v = tx
             kx += 1
-            tx = _crossing_r(cx0, sx, icx, kx, ax, ox, h)
+            tx = _crossing(cx0, sx, cmx, kx, ax, ox, h)
         else:
             v = ty
             ky += 1
-            ty = _crossing_r(cy0, sy, icy, ky, ay, oy, h)
+            ty = _crossing(cy0, sy, cmy, ky, ay, oy, h)
         if v < 0.0:
             v = 0.0
         last = v >= length
@@ -155,8 +140,8 @@ def _segment_gap(
         prev = v
         if t_out > t_in + 1e-12 or (first and flat):
             mid = 0.5 * (t_in + t_out)
-            col = int(np.rint((ax + mid * dx - ox) * ih))
-            row = int(np.rint((ay + mid * dy - oy) * ih))
+            col = int(np.rint((ax + mid * dx - ox) / h))
+            row = int(np.rint((ay + mid * dy - oy) / h))
             if row < 0 or row >= rows or col < 0 or col >= cols:
                 out = True
             else:
