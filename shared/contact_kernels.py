@@ -1,8 +1,12 @@
 """Compiled loops (numba) for the hot contact and clearance functions of ``shared.contact``.
 
-Each kernel computes, element by element and in the same floating-point order, what the
-vectorised numpy function of the same name in ``shared.contact`` computes with large
-temporary arrays (``*_numpy``: the references the tests compare against). The numpy forms
+Each kernel computes, element by element, what the vectorised numpy function of the same
+name in ``shared.contact`` computes with large temporary arrays (``*_numpy``: the references
+the tests compare against). The cell walks of segments and of the vertical contact keep the
+references' floating-point order, to the bit; the tilted and roll contact kernels agree to
+rounding (they multiply by reciprocals computed once per pivot and bring angles into
+(-pi, pi] by whole turns: within ~1e-15 rad, tested to 1e-9), and segments over level
+blocks take a closed form that agrees to rounding (``_level_segment_gap``). The numpy forms
 sort every segment's cell crossings and pad every pivot's window to the batch's largest;
 these walk the crossings in order and stop at the segment's end, which is what makes the
 planner's per-step evaluation affordable (benchmarks/bench_planner.py).
@@ -283,6 +287,21 @@ def block_level_kernel(d: np.ndarray, size: int, out: np.ndarray) -> None:
 
 
 @njit(cache=True, inline="always")
+def _level_candidate(ax: float, ay: float, az: float, bx: float, by: float, bz: float) -> bool:
+    """Whether a segment may take the closed form: finite ends (the walk decides the others:
+    an infinite end is outside the map) and not vertical."""
+    finite = (
+        math.isfinite(ax)
+        and math.isfinite(ay)
+        and math.isfinite(az)
+        and math.isfinite(bx)
+        and math.isfinite(by)
+        and math.isfinite(bz)
+    )
+    return finite and np.hypot(bx - ax, by - ay) >= 1e-12
+
+
+@njit(cache=True, inline="always")
 def _level_under(
     level: np.ndarray,
     bs: int,
@@ -321,13 +340,18 @@ def _level_under(
 def _level_segment_gap(
     ax: float, ay: float, az: float, bx: float, by: float, bz: float, dv: float, eps: float
 ) -> tuple[float, float, float, float, float]:
-    """``_segment_gap`` of a non-vertical segment over cells all of height ``dv`` (none
-    unknown or outside), without the walk: z is linear along the segment, so the walk's
-    minimum is at its first or last point or at b itself, and the touching points (z <= dv +
-    eps) are one interval, from an end to where z crosses dv + eps. The gap is the walk's to
-    the bit (the walk's z values lie between those of its first and last points); the
-    crossing is the exact one, where the walk interpolates it within its cell (the two
-    differ by rounding, ~1e-16 m). Returns the gap, the first and last touching parameters
+    """``_segment_gap`` of a non-vertical segment with finite ends over cells all of height
+    ``dv`` (none unknown or outside), without the walk: z is linear along the segment, so
+    the walk's minimum is at its first or last point or at b itself, and the touching points
+    (z <= dv + eps) are one interval, from an end to where z crosses dv + eps.
+
+    To rounding, not to the bit: the gap is the walk's, or 1 ulp below it when b lies
+    within 1e-12 of a cell line (the walk then ends its last interval at that line, not at
+    b, and may miss the ulp by which z there and b's own z differ); the touching flag can
+    differ the same way when dv + eps lies in that ulp; the crossing is the exact one, where
+    the walk interpolates it within its cell, and the two differ by about
+    ulp(dv + eps) / |slope| (1e-16 m at slope 1, 3e-12 m at 1e-6; the walk's own answer
+    degrades below |slope| ~ 1e-13). Returns the gap, the first and last touching parameters
     (inf, -inf when none) and the unit horizontal direction (dx, dy)."""
     hx, hy = bx - ax, by - ay
     length = np.hypot(hx, hy)
@@ -374,15 +398,15 @@ def segment_gaps_kernel(
     min_gap (N,), unknown (N,), outside (N,), touch_xy (N, 2, 2) and touch (N,).
 
     ``level`` holds each bs x bs block's one height (``block_level_kernel``; NaN where its
-    cells differ): a segment over level blocks only is evaluated without its walk
-    (``_level_segment_gap``), the others cell by cell; ``shortcut`` False walks every
-    segment (the tests' reference)."""
+    cells differ): a segment with finite ends over level blocks only is evaluated without
+    its walk (``_level_segment_gap``: the same to rounding), the others cell by cell;
+    ``shortcut`` False walks every segment (the tests' reference)."""
     n = a.shape[0]
     for i in range(n):
         ax, ay, az = a[i, 0], a[i, 1], a[i, 2]
         bx, by, bz = b[i, 0], b[i, 1], b[i, 2]
         dv = np.nan
-        if shortcut and np.hypot(bx - ax, by - ay) >= 1e-12:
+        if shortcut and _level_candidate(ax, ay, az, bx, by, bz):
             dv = _level_under(level, bs, ax, ay, bx, by, ox, oy, h)
         if math.isnan(dv):
             gap, unk, out, t_first, t_last, dx, dy = _segment_gap(
@@ -432,9 +456,11 @@ def segments_clear_kernel(
     unknown and past-the-edge cells count as the blocking height). The segment as a whole, or
     else each piece of it of at most one block's length, is clear for certain when its lowest
     end is at least tol + 1e-9 above the highest block under its cells (one cell to spare on
-    each side), all inside the grid. Only segments not shown clear so are evaluated exactly
-    (as ``segment_gaps_kernel``, over level blocks (``level``) without the walk), so ``ok``
-    is the same either way; ``prune`` False walks every segment (the tests' reference)."""
+    each side), all inside the grid. Only segments not shown clear so are evaluated, as
+    ``segment_gaps_kernel`` does (over level blocks (``level``) by the closed form of
+    ``_level_segment_gap``), so ``ok`` is the same either way; it is the walk's too, but
+    where the closed form's gap is within an ulp of -tol. ``prune`` False walks every
+    segment (the tests' reference)."""
     rows, cols = d.shape
     brows, bcols = bmax.shape
     n = a.shape[0]
@@ -472,7 +498,7 @@ def segments_clear_kernel(
         if sure:
             ok[i] = True
             continue
-        if prune and np.hypot(bx - ax, by - ay) >= 1e-12:
+        if prune and _level_candidate(ax, ay, az, bx, by, bz):
             dv = _level_under(level, bs, ax, ay, bx, by, ox, oy, h)
             if not math.isnan(dv):
                 gap, _, _, _, _ = _level_segment_gap(ax, ay, az, bx, by, bz, dv, eps)

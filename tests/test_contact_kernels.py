@@ -93,7 +93,8 @@ def _plateaus(rng: np.random.Generator) -> Grid:
 
 def _plateau_segments(rng: np.random.Generator, g: Grid, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Segments over a plateau grid: resting on it, just above and below, tilted so that
-    z crosses D + eps, along the axes, vertical, off the map."""
+    z crosses D + eps, nearly level through D + eps, along the axes, vertical, ending on
+    cell lines, off the map."""
     h = g.resolution
     rows, cols = g.d.shape
     a = np.column_stack(
@@ -108,30 +109,21 @@ def _plateau_segments(rng: np.random.Generator, g: Grid, n: int) -> tuple[np.nda
     ang[: n // 4] = rng.choice([0.0, np.pi / 2, np.pi, -np.pi / 2], n // 4)  # along the axes
     b = a + np.column_stack([length * np.cos(ang), length * np.sin(ang), np.zeros(n)])
     b[n // 4 : n // 4 + 10, :2] = a[n // 4 : n // 4 + 10, :2]  # vertical
+    on_line = slice(n // 2, n // 2 + n // 8)  # ends on a cell line (as flipper tips may)
+    b[on_line, 0] = g.origin[0] + (np.floor((b[on_line, 0] - g.origin[0]) / h) + 0.5) * h
     base = g.at(a[:, 0], a[:, 1])
     base = np.where(np.isnan(base), 0.035, base)
     a[:, 2] = base + rng.choice([0.0, 0.0, 1e-12, -1e-12, 0.002, -0.002, 0.004, 0.01], n)
     b[:, 2] = a[:, 2] + rng.choice([0.0, 0.0, 0.003, -0.003, 0.02, -0.02], n) * rng.random(n)
+    level = slice(n - n // 8, n)  # nearly level, through D + eps
+    a[level, 2] = base[level] + 0.005 - rng.uniform(1e-12, 1e-9, n // 8)
+    b[level, 2] = base[level] + 0.005 + rng.uniform(1e-12, 1e-9, n // 8)
     return a, b
 
 
-@pytest.mark.parametrize("seed", range(6))
-def test_segment_gaps_level_blocks_equal_numpy(seed: int) -> None:
-    """Over level plateaus, where most segments take the closed form (``Grid.levels``),
-    ``segment_gaps`` still equals the numpy reference's walk: the gaps and the touching
-    points within 1e-12 m, the flags exactly; and the closed form is what is taken there:
-    level heights falsified by 1 mm change the gaps."""
-    rng = np.random.default_rng(900 + seed)
-    g = _plateaus(rng)
-    a, b = _plateau_segments(rng, g, 600)
-    ref = segment_gaps_numpy(g, a, b, 0.005)
-    got = segment_gaps(g, a, b, 0.005)
-    _same(ref.min_gap, got.min_gap, 1e-12)
-    _same(ref.touch_xy, got.touch_xy, 1e-12)
-    for name in ("unknown", "outside", "touch"):
-        assert (getattr(ref, name) == getattr(got, name)).all(), name
-    assert got.touch.any() and not got.touch.all()
-    assert (got.min_gap < 0).any() and (got.min_gap > 0).any()
+def _walked(g: Grid, a: np.ndarray, b: np.ndarray, eps: float, level: np.ndarray) -> tuple:
+    """``segment_gaps_kernel``'s outputs with the given block levels, ``shortcut`` on
+    (NaN levels: the walk of every segment)."""
     n = a.shape[0]
     outs = (
         np.empty(n),
@@ -140,10 +132,98 @@ def test_segment_gaps_level_blocks_equal_numpy(seed: int) -> None:
         np.empty((n, 2, 2)),
         np.empty(n, bool),
     )
-    segment_gaps_kernel(
-        *_grid_args(g), g.levels() + 0.001, 8, True, _points(a), _points(b), 0.005, *outs
+    segment_gaps_kernel(*_grid_args(g), level, 8, True, _points(a), _points(b), eps, *outs)
+    return outs
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_segment_gaps_level_blocks_equal_numpy(seed: int) -> None:
+    """Over level plateaus, where most segments take the closed form (``Grid.levels``),
+    ``segment_gaps`` still equals the numpy reference's walk: the gaps within 1e-12 m, the
+    touching points within 1e-12 m but for nearly level segments through D + eps (whose
+    crossing the walk interpolates), the flags exactly; and the closed form is what is taken
+    there: level heights falsified by 1 mm change the gaps."""
+    rng = np.random.default_rng(900 + seed)
+    g = _plateaus(rng)
+    a, b = _plateau_segments(rng, g, 800)
+    eps = 0.005
+    ref = segment_gaps_numpy(g, a, b, eps)
+    got = segment_gaps(g, a, b, eps)
+    _same(ref.min_gap, got.min_gap, 1e-12)
+    steep = np.abs(b[:, 2] - a[:, 2]) > 1e-5 * np.hypot(b[:, 0] - a[:, 0], b[:, 1] - a[:, 1])
+    _same(ref.touch_xy[steep], got.touch_xy[steep], 1e-12)
+    for name in ("unknown", "outside", "touch"):
+        assert (getattr(ref, name) == getattr(got, name)).all(), name
+    assert got.touch.any() and not got.touch.all()
+    assert (got.min_gap < 0).any() and (got.min_gap > 0).any()
+    falsified = _walked(g, a, b, eps, g.levels() + 0.001)
+    assert not np.allclose(falsified[0], got.min_gap)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_segment_gaps_level_blocks_against_the_walk(seed: int) -> None:
+    """The closed form against the kernel's own walk, as ``_level_segment_gap`` states it:
+    the gap to the bit and the touching flag exactly where b is off the cell lines, else
+    the gap within 1 ulp of z; the touching points within ulp(D + eps) / |slope| (the nearly
+    level segments' crossing) plus 1e-15 m; the flags exactly; ``segments_clear`` the same
+    but where the gap is within an ulp of -tol. An infinite end is outside, as the walk
+    says."""
+    rng = np.random.default_rng(950 + seed)
+    g = _plateaus(rng)
+    a, b = _plateau_segments(rng, g, 1000)
+    # and descending segments of random slopes within the low plateau (x < 16 cells)
+    m = 6000
+    h = g.resolution
+    da = np.column_stack(
+        [
+            g.origin[0] + rng.uniform(2, 14, m) * h,
+            g.origin[1] + rng.uniform(2, 62, m) * h,
+            0.035 + rng.uniform(0.0, 0.02, m),
+        ]
     )
-    assert not np.allclose(outs[0], got.min_gap)
+    db = da + np.column_stack(
+        [rng.uniform(-1.5, 1.5, m) * h, rng.uniform(-1.5, 1.5, m) * h, -rng.uniform(0, 0.02, m)]
+    )
+    a, b = np.concatenate([a, da]), np.concatenate([b, db])
+    eps = 0.005
+    got = segment_gaps(g, a, b, eps)
+    walk = _walked(g, a, b, eps, np.full_like(g.levels(), np.nan))
+    off = np.ones(a.shape[0], bool)
+    for axis in (0, 1):
+        f = (b[:, axis] - g.origin[axis]) / h + 0.5
+        off &= np.abs(f - np.rint(f)) > 1e-6
+    assert (~off).sum() >= 50  # ends on cell lines are there
+    # the walk's z at its last point, az + slope * length, rounds below b's own z at times:
+    # those cases are there, so the gap's equality below tests that the closed form has it
+    length = np.hypot(b[:, 0] - a[:, 0], b[:, 1] - a[:, 1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z_end = a[:, 2] + ((b[:, 2] - a[:, 2]) / length) * length
+    assert (off & (z_end < np.minimum(a[:, 2], b[:, 2])) & (got.min_gap < 1.0)).sum() >= 3
+    assert np.array_equal(got.min_gap[off], walk[0][off])
+    assert np.array_equal(got.touch[off, 0], walk[4][off])
+    same = got.min_gap == walk[0]  # infinite gaps (no cell) included
+    ulp_z = np.spacing(np.maximum(np.abs(a[:, 2]), np.abs(b[:, 2])))  # z's rounding
+    with np.errstate(invalid="ignore"):  # inf - inf where both are inf (no cell)
+        near = np.abs(np.where(same, 0.0, got.min_gap - walk[0])) <= ulp_z
+    assert (same | near).all()
+    assert np.array_equal(got.unknown, walk[1]) and np.array_equal(got.outside, walk[2])
+    both = got.touch[:, 0] & walk[4]
+    slope = np.abs(b[:, 2] - a[:, 2]) / np.maximum(length, 1e-300)
+    bound = 4 * np.spacing(0.2) / np.maximum(slope, 1e-300) + 1e-15
+    err = np.abs(got.touch_xy - walk[3]).max(axis=(1, 2))
+    assert (err[both] <= bound[both]).all()
+    assert (err[both] > 1e-13).any()  # the nearly level crossings are there
+    tol = 0.002
+    clear = segments_clear(g, a, b, eps, tol)
+    walked_clear = ~((walk[0] < -tol) | walk[1] | walk[2])
+    tie = np.abs(walk[0] + tol) <= np.spacing(tol)
+    assert np.array_equal(clear[~tie], walked_clear[~tie])
+    # an infinite end: the walk decides, outside the map
+    p = np.array([[g.origin[0] + 0.03, g.origin[1] + 0.03, 0.05]])
+    q = p.copy()
+    q[0, 0] = np.inf
+    assert bool(segment_gaps(g, p, q, eps).outside[0])
+    assert not bool(segments_clear(g, p, q, eps, tol)[0])
 
 
 def test_block_level_equals_brute_force() -> None:
