@@ -39,19 +39,15 @@ class Grid:
 
     def blocks(self, size: int = BLOCK) -> FloatArray:
         """``block_max`` of ``d``, computed on first use for each block size."""
-        b = self._blocks.get(size)
-        if b is None:
-            b = block_max(self.d, size)
-            self._blocks[size] = b
-        return b
+        if size not in self._blocks:
+            self._blocks[size] = block_max(self.d, size)
+        return self._blocks[size]
 
     def levels(self, size: int = BLOCK) -> FloatArray:
         """``block_level`` of ``d``, computed on first use for each block size."""
-        b = self._levels.get(size)
-        if b is None:
-            b = block_level(self.d, size)
-            self._levels[size] = b
-        return b
+        if size not in self._levels:
+            self._levels[size] = block_level(self.d, size)
+        return self._levels[size]
 
     def lookup(self, row: NDArray[np.intp], col: NDArray[np.intp]) -> FloatArray:
         """D at integer cells; +_BIG for unknown or outside cells. Any shape."""

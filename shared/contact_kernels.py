@@ -543,25 +543,19 @@ def _tilted_cell(
     dd: float,
     ll: float,
     centre: float,
-    a_0: np.ndarray,
-    a_1: np.ndarray,
-    det: np.ndarray,
-    idet: np.ndarray,
-    unit: np.ndarray,
-    bb: np.ndarray,
-    px: np.ndarray,
-    py: np.ndarray,
-    cand: np.ndarray,
-    rel: np.ndarray,
+    normals: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    scratch: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
 ) -> tuple[bool, float, float, bool]:
     """The column over the rectangle centred at (cx, cy) (relative to the pivot), of half
     sides hx, hy and top dd, cut by the plane whose half-plane normals are a_0, a_1, within
     the disc of squared radius ll: whether any vertex is in it, and the vertices' largest and
     smallest angle relative to ``centre`` (made continuous when they straddle the back),
-    and whether they did straddle. ``det``, ``idet`` (10,) and ``unit`` (5, 3) are the
-    normals' pairwise determinants, their reciprocals and the unit normals with their
-    lengths (``_tilted_normals``: they do not depend on the cell); bb, px, py, cand, rel are
-    scratch."""
+    and whether they did straddle. ``normals`` holds a_0, a_1 and the cell-independent
+    det, idet (10,) and unit (5, 3): the normals' pairwise determinants, their reciprocals
+    and the unit normals with their lengths (``_tilted_normals``); ``scratch`` holds bb (5,),
+    px, py, cand and rel (20,)."""
+    a_0, a_1, det, idet, unit = normals
+    bb, px, py, cand, rel = scratch
     tol = 1e-9
     bb[0] = hx - cx
     bb[1] = cx + hx
@@ -683,6 +677,7 @@ def tilted_first_contact_kernel(
     py = np.empty(20)
     cand = np.empty(20, np.bool_)
     rel = np.empty(20)
+    scratch = (bb, px, py, cand, rel)
     half = 0.5 * h
     ll = length * length
     grow = 1e-6
@@ -715,6 +710,7 @@ def tilted_first_contact_kernel(
         a_0[3], a_1[3] = a1y, a2y
         a_0[4], a_1[4] = a1z, a2z
         _tilted_normals(a_0, a_1, det, idet, unit)
+        normals = (a_0, a_1, det, idet, unit)
         # the prefilter's octagon, per row: only columns it may keep are visited
         for dr in range(-w, w + 1):
             cy = oy + (r0 + dr) * h - pyi
@@ -753,16 +749,8 @@ def tilted_first_contact_kernel(
                         top - pzi + grow,
                         ll_block,
                         centre,
-                        a_0,
-                        a_1,
-                        det,
-                        idet,
-                        unit,
-                        bb,
-                        px,
-                        py,
-                        cand,
-                        rel,
+                        normals,
+                        scratch,
                     )
                     if not any_c:
                         continue  # no cell of the block has a vertex in the disc
@@ -810,23 +798,7 @@ def tilted_first_contact_kernel(
                         continue
                     dd = _lookup(d, row, col) - pzi
                     any_c, rmax, rmin, _ = _tilted_cell(
-                        cx,
-                        cy,
-                        half,
-                        half,
-                        dd,
-                        ll,
-                        centre,
-                        a_0,
-                        a_1,
-                        det,
-                        idet,
-                        unit,
-                        bb,
-                        px,
-                        py,
-                        cand,
-                        rel,
+                        cx, cy, half, half, dd, ll, centre, normals, scratch
                     )
                     if not any_c:
                         continue
