@@ -44,6 +44,8 @@ log = logging.getLogger("flipper.demo")
 DEFAULT_SCENARIO = "step:angle=20"
 DEFAULT_OUT = Path("out/demo")
 TIMEOUT_STOPS = ("pose_stale", "servo_stale")  # stop reasons a host freeze can cause
+_BUS = "servo_error: bus: "  # ... and the Dynamixel bus on which no servo answered in time
+_BUS_SILENT = ": no servo answers"
 HOST_STALL_LOOKBACK = 0.25  # s before the stop's status in which a host stall explains it
 
 
@@ -264,11 +266,22 @@ def _add_rendered_view(summary: dict[str, Any], run_log: Any, cfg: Any, out: Pat
     write_json_atomic(out / "summary.json", summary)
 
 
+def timeout_stop(reason: str | None) -> bool:
+    """Whether a stop reason is a timeout, which a frozen host causes as surely as a fault
+    does: no pose or no servo state in time (``TIMEOUT_STOPS``), or a Dynamixel bus on
+    which every servo missed its replies (``servo_error: bus: PORT: no servo answers``; an
+    emulated bus's server is one of the frozen processes). A servo's own error is not."""
+    if not reason:
+        return False
+    silent_bus = reason.startswith(_BUS) and reason.endswith(_BUS_SILENT)
+    return reason.startswith(TIMEOUT_STOPS) or silent_bus
+
+
 def host_stalls_at_stop(run_log: Any, t0: float, stalls: list[Stall]) -> list[Stall]:
     """The host stalls that explain the run's stop, or [] when none does.
 
     The run must have stopped (its first ``stopped`` status, at ``run_log.status_t`` s after
-    ``t0`` on the monotonic clock) for a timeout (``TIMEOUT_STOPS``), and a stall must overlap
+    ``t0`` on the monotonic clock) for a timeout (``timeout_stop``), and a stall must overlap
     the ``HOST_STALL_LOOKBACK`` s before that status arrived.
     """
     for t, state, reason in zip(
@@ -276,7 +289,7 @@ def host_stalls_at_stop(run_log: Any, t0: float, stalls: list[Stall]) -> list[St
     ):
         if state != "stopped":
             continue
-        if not reason or not reason.startswith(TIMEOUT_STOPS):
+        if not timeout_stop(reason):
             return []
         t_stop = t0 + float(t)
         return stalls_overlapping(stalls, t_stop - HOST_STALL_LOOKBACK, t_stop)

@@ -21,7 +21,7 @@ import zenoh
 
 from shared.client import client_session
 from shared.codec import decode, encode
-from shared.demo import HOST_STALL_LOOKBACK, TIMEOUT_STOPS, free_port, local_env
+from shared.demo import HOST_STALL_LOOKBACK, free_port, local_env, timeout_stop
 from shared.deployment import load_deployment
 from shared.host_stalls import HostStallWatch, stalls_overlapping
 from shared.keys import Keys
@@ -172,7 +172,7 @@ def assert_run_done(st: Stack, items: list[tuple[float, bytes]], run_id: str | N
 def raise_if_host_froze(st: Stack, t: float, s: FollowerStatus) -> None:
     """HostFreezeError when status ``s``, received at ``t`` (monotonic), is a stop on a
     timeout within ``HOST_STALL_LOOKBACK`` s after a host stall."""
-    if s.state == "stopped" and s.reason and s.reason.startswith(TIMEOUT_STOPS):
+    if s.state == "stopped" and timeout_stop(s.reason):
         blamed = stalls_overlapping(st.host.stalls(), t - HOST_STALL_LOOKBACK, t)
         if blamed:
             raise HostFreezeError(

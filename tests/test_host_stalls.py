@@ -13,7 +13,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from shared.demo import HOST_STALL_LOOKBACK, host_stalls_at_stop
+from shared.demo import HOST_STALL_LOOKBACK, host_stalls_at_stop, timeout_stop
 from shared.host_stalls import HostStallWatch, Stall, parse_line, stalls_overlapping
 
 
@@ -108,6 +108,24 @@ def test_stop_blamed_on_host_stall_only_for_a_timeout_near_a_stall() -> None:
     assert host_stalls_at_stop(corridor, t0, [near]) == []
     done = _log([1.0, 2.0], ["following", "done"], [None, None])
     assert host_stalls_at_stop(done, t0, [near]) == []
+    # the emulated bus's server froze with the host: every servo missed its replies
+    silent = "servo_error: bus: /tmp/flipper-35001-dynamixel: no servo answers"
+    bus = _log([1.0, 2.0], ["following", "stopped"], [None, silent])
+    assert host_stalls_at_stop(bus, t0, [far, near]) == [near]
+    assert host_stalls_at_stop(bus, t0, [far]) == []
+    # a servo's own fault is not a timeout, whatever the host did
+    for reason in ("servo_error: alpha_l (id 6): overheating", "servo_error: bus: gone"):
+        own = _log([1.0, 2.0], ["following", "stopped"], [None, reason])
+        assert host_stalls_at_stop(own, t0, [near]) == []
+
+
+def test_timeout_stops() -> None:
+    assert timeout_stop("pose_stale: no pose for 60 ms (limit 50 ms)")
+    assert timeout_stop("servo_stale: no servo state for 120 ms")
+    assert timeout_stop("servo_error: bus: /dev/ttyUSB0: no servo answers")
+    assert not timeout_stop("servo_error: beta_r (id 5): no reply")
+    assert not timeout_stop("corridor: 0.2 m off")
+    assert not timeout_stop(None) and not timeout_stop("")
 
 
 def test_rerun_if_host_froze(tmp_path: Path) -> None:
