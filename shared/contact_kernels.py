@@ -508,6 +508,9 @@ def segments_clear_kernel(
         ok[i] = not (gap < -tol or unk or out)
 
 
+_WRAP_TURNS = 4.0 * np.pi  # |angle| up to which ``_tilted_cell`` wraps by whole turns
+
+
 @njit(cache=True, inline="always")
 def _tilted_normals(
     a_0: np.ndarray, a_1: np.ndarray, det: np.ndarray, idet: np.ndarray, unit: np.ndarray
@@ -607,12 +610,16 @@ def _tilted_cell(
         if not cand[q]:
             continue
         r = np.arctan2(py[q], px[q]) - centre
-        # into (-pi, pi] (what arctan2(sin r, cos r) gives, to rounding, without its three
-        # transcendental calls)
-        while r > np.pi:
-            r -= 2.0 * np.pi
-        while r <= -np.pi:
-            r += 2.0 * np.pi
+        # into [-pi, pi], what arctan2(sin r, cos r) gives (-pi stays -pi), to rounding and
+        # without its three transcendental calls: by whole turns where that takes at most
+        # two; a huge or non-finite r (a huge or infinite range) by arctan2 itself
+        if abs(r) <= _WRAP_TURNS:
+            while r > np.pi:
+                r -= 2.0 * np.pi
+            while r < -np.pi:
+                r += 2.0 * np.pi
+        else:
+            r = np.arctan2(np.sin(r), np.cos(r))
         rel[q] = r
         any_c = True
         rmax = max(rmax, r)
@@ -656,7 +663,12 @@ def tilted_first_contact_kernel(
     bounds the angle of every cell in it; stopping when no block left can raise the maximum
     nor reach ``upper``. Blocks near the pivot, or whose vertices span nearly a half turn or
     come near the back of the range, are never skipped. ``prune`` False visits every cell (the
-    tests' reference for the pruning)."""
+    tests' reference for the pruning).
+
+    Meant for finite ranges narrower than a half turn (the flippers'). A vertex exactly at
+    ``upper`` (a contact there blocks) or exactly at the back of the range is a tie that
+    rounding decides, here as in the reference: such ties may come out differently
+    (blocked or not, found or not) from the reference's."""
     n = p.shape[0]
     w = int(np.ceil((length + h) / h)) + 1
     dcx = np.empty(4)

@@ -6,6 +6,9 @@ and degenerate segments, pivots near drop-offs."""
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -659,3 +662,34 @@ def test_below_angle_is_certain(seed: int) -> None:
             assert math.atan2(yi, xi) <= bi and float(np.arctan2(yi, xi)) <= bi
     assert 0.2 * n < skipped < 0.8 * n
     assert not _below_angle(-1.0, 1.0, math.nan)  # no angle yet: never skipped
+
+
+def test_tilted_kernel_ends_on_huge_and_infinite_ranges() -> None:
+    """Angle ranges far from the flippers' (centred at 200 rad, or unbounded) end, and the
+    finite one agrees with the reference: the whole-turn wrap of ``_tilted_cell`` leaves
+    such angles to arctan2 (a loop of 2 pi steps would not end on an infinite angle). In a
+    child process, so that a hang fails the test instead of stopping the suite."""
+    code = (
+        "import numpy as np\n"
+        "from shared.contact import Grid, tilted_first_contact, tilted_first_contact_numpy\n"
+        "g = Grid(np.full((60, 60), 0.02), 0.005, (0.0, 0.0))\n"
+        "p = np.array([[0.15, 0.15, 0.02]] * 3)\n"
+        "e1 = np.array([[1.0, 0.0, 0.0]] * 3)\n"
+        "e2 = np.array([[0.0, 0.0, 1.0]] * 3)\n"
+        "lo = np.array([200.0, -np.inf, 1e17])\n"
+        "hi = np.array([200.5, 0.5, 1e17])\n"
+        "got = tilted_first_contact(g, p, e1, e2, 0.135, lo, hi)\n"
+        "ref = tilted_first_contact_numpy(g, p[:1], e1[:1], e2[:1], 0.135, lo[:1], hi[:1])\n"
+        "assert got.shape == (3,)\n"
+        "assert abs(got[0] - ref[0]) <= 1e-9 or got[0] == ref[0], (got, ref)\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+        cwd=Path(__file__).resolve().parents[1],
+    )
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
