@@ -576,11 +576,17 @@ def tilted_first_contact(
 ) -> FloatArray:
     """First contact angle in a tilted plane (see ``tilted_first_contact_numpy``, the
     vectorised reference, for the definition); a compiled loop over each pivot's cells that
-    skips the ``block`` x ``block`` blocks of cells that cannot change the result."""
+    skips the ``block`` x ``block`` blocks of cells that cannot change the result. The ranges
+    [lower, upper] must be under a half turn wide (ValueError otherwise): the kernel's search
+    would lose contacts reached through the lower end of a wider one."""
     from shared.contact_kernels import tilted_first_contact_kernel
 
     p = _points(pivots)
     n = p.shape[0]
+    lo, hi = _owned(lower, (n,)), _owned(upper, (n,))
+    span = hi - lo
+    if n and not ((span >= 0.0) & (span < np.pi)).all():  # NaN and infinite ones included
+        raise ValueError("tilted_first_contact: every range needs 0 <= upper - lower < pi (finite)")
     out = np.empty(n)
     tilted_first_contact_kernel(
         *_grid_args(grid),
@@ -591,8 +597,8 @@ def tilted_first_contact(
         _owned(e1, (n, 3)),
         _owned(e2, (n, 3)),
         float(length),
-        _owned(lower, (n,)),
-        _owned(upper, (n,)),
+        lo,
+        hi,
         out,
     )
     return out

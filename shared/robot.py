@@ -53,6 +53,14 @@ class Limits(_Section):
                 raise ValueError(f"{name}_min ({lo}) is greater than {name}_max ({hi})")
             if abs(lo) > math.pi or abs(hi) > math.pi:
                 raise ValueError(f"{name} range [{lo}, {hi}] is not in radians within [-pi, pi]")
+        # the flippers' first contact in a tilted plane (shared.contact) is found for ranges
+        # under a half turn: a wider one would lose contacts reached through its lower end
+        if self.flipper_max - self.flipper_min >= math.pi:
+            raise ValueError(
+                f"flipper range [{self.flipper_min}, {self.flipper_max}] spans "
+                f"{math.degrees(self.flipper_max - self.flipper_min):.1f} deg: the planner "
+                "handles flipper ranges under 180 deg"
+            )
         return self
 
 

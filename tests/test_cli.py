@@ -209,6 +209,10 @@ BAD_INPUT: dict[str, tuple[Callable[[Path], list[str]], tuple[str, ...]]] = {
         _case_robot("limits", "flipper_min = 1.0\nflipper_max = 0.5"),
         ("flipper_min", "flipper_max"),
     ),
+    "robot flipper range of half a turn": (
+        _case_robot("limits", "flipper_min = -1.6\nflipper_max = 1.6"),
+        ("flipper range", "under 180 deg"),
+    ),
     "robot file missing": (
         _case_args(FLAT, "--robot", "/nonexistent/robot.toml"),
         ("robot", "no such file"),

@@ -665,23 +665,34 @@ def test_below_angle_is_certain(seed: int) -> None:
 
 
 def test_tilted_kernel_ends_on_huge_and_infinite_ranges() -> None:
-    """Angle ranges far from the flippers' (centred at 200 rad, or unbounded) end, and the
-    finite one agrees with the reference: the whole-turn wrap of ``_tilted_cell`` leaves
-    such angles to arctan2 (a loop of 2 pi steps would not end on an infinite angle). In a
-    child process, so that a hang fails the test instead of stopping the suite."""
+    """Angle ranges far from the flippers' (centred at 200 rad or at 1e17, or unbounded)
+    end, and the finite ones agree with the reference: the whole-turn wrap of
+    ``_tilted_cell`` leaves such angles to arctan2 (a loop of 2 pi steps would not end on an
+    infinite angle). ``tilted_first_contact`` refuses the unbounded range; the kernel itself
+    is called with it. In a child process, so that a hang fails the test instead of
+    stopping the suite."""
     code = (
         "import numpy as np\n"
-        "from shared.contact import Grid, tilted_first_contact, tilted_first_contact_numpy\n"
+        "from shared.contact import Grid, _grid_args, tilted_first_contact\n"
+        "from shared.contact import tilted_first_contact_numpy\n"
+        "from shared.contact_kernels import tilted_first_contact_kernel\n"
         "g = Grid(np.full((60, 60), 0.02), 0.005, (0.0, 0.0))\n"
         "p = np.array([[0.15, 0.15, 0.02]] * 3)\n"
         "e1 = np.array([[1.0, 0.0, 0.0]] * 3)\n"
         "e2 = np.array([[0.0, 0.0, 1.0]] * 3)\n"
-        "lo = np.array([200.0, -np.inf, 1e17])\n"
-        "hi = np.array([200.5, 0.5, 1e17])\n"
-        "got = tilted_first_contact(g, p, e1, e2, 0.135, lo, hi)\n"
+        "lo = np.array([200.0, 1e17, -np.inf])\n"
+        "hi = np.array([200.5, 1e17, 0.5])\n"
+        "got = tilted_first_contact(g, p[:2], e1[:2], e2[:2], 0.135, lo[:2], hi[:2])\n"
         "ref = tilted_first_contact_numpy(g, p[:1], e1[:1], e2[:1], 0.135, lo[:1], hi[:1])\n"
-        "assert got.shape == (3,)\n"
         "assert abs(got[0] - ref[0]) <= 1e-9 or got[0] == ref[0], (got, ref)\n"
+        "try:\n"
+        "    tilted_first_contact(g, p, e1, e2, 0.135, lo, hi)\n"
+        "    raise SystemExit('an unbounded range was accepted')\n"
+        "except ValueError:\n"
+        "    pass\n"
+        "out = np.empty(3)\n"
+        "tilted_first_contact_kernel(*_grid_args(g), g.blocks(8), 8, True, p, e1, e2, 0.135,"
+        " lo, hi, out)\n"
         "print('ok')\n"
     )
     out = subprocess.run(
@@ -692,4 +703,18 @@ def test_tilted_kernel_ends_on_huge_and_infinite_ranges() -> None:
         check=False,
         cwd=Path(__file__).resolve().parents[1],
     )
-    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stdout + out.stderr
+
+
+def test_tilted_first_contact_refuses_ranges_of_half_a_turn_or_more() -> None:
+    """A range of half a turn or more (or reversed, or NaN) is a ValueError; one just under
+    half a turn is searched."""
+    g = Grid(np.full((20, 20), 0.02), 0.005, (0.0, 0.0))
+    p = np.array([[0.05, 0.05, 0.02]])
+    e1, e2 = np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 0.0, 1.0]])
+    for lo, hi in ((-2.0, 2.0), (-1.5, -1.5 + np.pi), (0.5, 0.4), (np.nan, 0.0)):
+        with pytest.raises(ValueError, match="upper - lower"):
+            tilted_first_contact(g, p, e1, e2, 0.135, np.array([lo]), np.array([hi]))
+    got = tilted_first_contact(g, p, e1, e2, 0.135, np.array([-1.5]), np.array([1.5]))
+    ref = tilted_first_contact_numpy(g, p, e1, e2, 0.135, np.array([-1.5]), np.array([1.5]))
+    _same(ref, got, 1e-9)
