@@ -357,8 +357,19 @@ class Checker:
         if owner.size == 0:
             return np.ones(qa.shape[0], bool)
         a, b = self.body_segments(qi)
-        seg_ok = segments_clear(self.grid, a, b, self.cfg.eps, self.cfg.tol)
-        sample_ok = np.asarray(seg_ok.reshape(qi.shape[0], -1).all(axis=1))
+        # samples of the same base pose (transitions from one parent to one pose with other
+        # flippers, as many samples each) have the same tracks and belly, to the bit: those
+        # are checked once, the flippers of every sample
+        s_n, per = qi.shape[0], a.shape[0] // qi.shape[0]
+        n_base = per - len(FLIPPERS)
+        first, inv = _first_of_equal_rows(qi[:, : ROLL + 1])
+        base_rows = (first[:, None] * per + np.arange(n_base)[None, :]).ravel()
+        flip_rows = (np.arange(s_n)[:, None] * per + np.arange(n_base, per)[None, :]).ravel()
+        rows = np.concatenate([base_rows, flip_rows])
+        seg_ok = segments_clear(self.grid, a[rows], b[rows], self.cfg.eps, self.cfg.tol)
+        base_ok = np.asarray(seg_ok[: base_rows.size].reshape(first.size, n_base).all(axis=1))
+        flip_ok = np.asarray(seg_ok[base_rows.size :].reshape(s_n, len(FLIPPERS)).all(axis=1))
+        sample_ok = base_ok[inv] & flip_ok
         bad = np.zeros(qa.shape[0], bool)
         np.logical_or.at(bad, owner, ~sample_ok)
         return ~bad
@@ -380,6 +391,22 @@ class Checker:
 
 
 # ------------------------------------------------------------------------------------------------
+
+
+def _first_of_equal_rows(key: FloatArray) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """The first row (in order) of each group of equal rows of ``key`` (N, C), and each
+    row's group (N,): ``np.unique(key, axis=0, return_index=True, return_inverse=True)``'s
+    index and inverse up to the groups' numbering, by one stable lexsort (the groups are
+    numbered in the sorted order). NaN rows are each their own group."""
+    n = key.shape[0]
+    order = np.lexsort(key.T[::-1])
+    s = key[order]
+    new = np.ones(n, bool)
+    new[1:] = (s[1:] != s[:-1]).any(axis=1)
+    group = np.cumsum(new) - 1
+    inv = np.empty(n, np.intp)
+    inv[order] = group
+    return np.asarray(order[new], np.intp), inv
 
 
 def first_failure(fails: list[NDArray[np.int16]]) -> NDArray[np.int16]:

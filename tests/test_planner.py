@@ -384,7 +384,8 @@ def test_flipper_contacts_equal_each_flipper_apart() -> None:
 
 def test_sweep_ok_equals_sweep() -> None:
     """The planner's pruned sweep check gives the exact sweep's verdict: random transitions
-    between configurations over a step (some sink into it, some leave the map)."""
+    between configurations over a step (some sink into it, some leave the map), and
+    transitions from one parent to one pose with other flippers."""
     robot = _robot()
     emap = load_map("step:angle=20", (0.0, 0.0), (1.5, 0.0))
     inflated = inflate_map(emap, robot.geometry.wheel_radius)
@@ -400,9 +401,54 @@ def test_sweep_ok_equals_sweep() -> None:
     qa[:, 6:] = rng.uniform(-1.0, 0.9, (n, 4))
     qb = qa + rng.normal(0.0, 0.02, (n, 10))
     qb[::3, 2] = qa[::3, 2] - 0.05
+    # as the planner sweeps them: one parent to one pose with other flippers, so that many
+    # samples share their base pose (checked once by sweep_ok) and differ in their flippers
+    rest = np.zeros(10)  # resting on the floor before the step, flippers raised
+    rest[0], rest[2], rest[6:] = 0.2, float(planner.grid.at(np.array(0.2), np.array(0.0))), 0.3
+    qa[200:] = rest
+    qb[200:] = rest
+    qb[200:, 0] += 0.015
+    qb[200:, 6:] = rest[6:] + rng.uniform(-0.6, 0.3, (n - 200, 4))  # some into the floor
     ok, _ = planner.checker.sweep(qa, qb)
     assert np.array_equal(planner.checker.sweep_ok(qa, qb), ok)
     assert ok.any() and not ok.all()
+    assert ok[200:].any() and not ok[200:].all()  # the shared base passes, some flippers not
+
+
+def test_sweep_ok_checks_each_base_pose_once_and_every_flipper() -> None:
+    """Transitions from one parent to one pose with other flippers share their samples'
+    base poses, which ``sweep_ok`` checks once: the base lowered onto a one-cell ridge
+    under its middle (which only the tracks and the belly of the interior samples meet, the
+    flippers raised) or short of it, and flippers lowered into the floor: its verdicts are
+    the exact sweep's, transition by transition."""
+    robot = _robot()
+    d = np.zeros((80, 200))
+    d[:, 80] = 0.01  # a ridge across the map at x = 0.24, between S2 (0.15) and S1 (0.295)
+    checker = Checker(Grid(d, 0.003, (0.0, 0.0)), robot, PlannerConfig())
+    rng = np.random.default_rng(3)
+    n = 60
+    qa = np.zeros((n, 10))
+    qa[:, 0], qa[:, 1], qa[:, 2], qa[:, 6:] = 0.15, 0.12, 0.015, 0.9  # above it, flippers up
+    qb = qa.copy()
+    qb[: n // 2, 2] = 0.0  # lowered onto the floor: the interior samples meet the ridge
+    qb[n // 2 :, 2] = 0.0125  # lowered, but kept above it
+    qb[:, 6:] = 0.9 + rng.uniform(-0.1, 0.05, (n, 4))
+    qb[n - 5 :, 6:] = -0.5  # flippers lowered into the floor
+    ok, _ = checker.sweep(qa, qb)
+    assert np.array_equal(checker.sweep_ok(qa, qb), ok)
+    assert not ok[: n // 2].any() and ok[n // 2 : n - 5].all() and not ok[n - 5 :].any()
+
+
+def test_first_of_equal_rows_equals_numpy_unique() -> None:
+    """``_first_of_equal_rows`` against ``np.unique``: the same groups, each row's first."""
+    from shared.checks import _first_of_equal_rows
+
+    rng = np.random.default_rng(5)
+    key = rng.integers(0, 3, (400, 6)).astype(np.float64)
+    first, inv = _first_of_equal_rows(key)
+    _, ref_first, ref_inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    assert np.array_equal(first, ref_first) and np.array_equal(inv, ref_inv.reshape(-1))
+    assert np.array_equal(key[first][inv], key)
 
 
 def test_exact_margins_from_pose_parts_equal_exact_margins() -> None:
