@@ -5,7 +5,7 @@ name in ``shared.contact`` computes with large temporary arrays (``*_numpy``: th
 the tests compare against). The cell walks of segments and of the vertical contact keep the
 references' floating-point order, to the bit; the tilted and roll contact kernels agree to
 rounding (they multiply by reciprocals computed once per pivot and bring angles into
-(-pi, pi] by whole turns: within ~1e-15 rad, tested to 1e-9), and segments over level
+[-pi, pi] by whole turns: within ~1e-15 rad, tested to 1e-9), and segments over level
 blocks take a closed form that agrees to rounding (``_level_segment_gap``). The numpy forms
 sort every segment's cell crossings and pad every pivot's window to the batch's largest;
 these walk the crossings in order and stop at the segment's end, which is what makes the
