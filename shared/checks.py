@@ -362,7 +362,7 @@ class Checker:
         # are checked once, the flippers of every sample
         s_n, per = qi.shape[0], a.shape[0] // qi.shape[0]
         n_base = per - len(FLIPPERS)
-        first, inv = _first_of_equal_rows(qi[:, : ROLL + 1])
+        first, inv = unique_rows(qi[:, : ROLL + 1])
         base_rows = (first[:, None] * per + np.arange(n_base)[None, :]).ravel()
         flip_rows = (np.arange(s_n)[:, None] * per + np.arange(n_base, per)[None, :]).ravel()
         rows = np.concatenate([base_rows, flip_rows])
@@ -393,20 +393,24 @@ class Checker:
 # ------------------------------------------------------------------------------------------------
 
 
-def _first_of_equal_rows(key: FloatArray) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-    """The first row (in order) of each group of equal rows of ``key`` (N, C), and each
-    row's group (N,): ``np.unique(key, axis=0, return_index=True, return_inverse=True)``'s
-    index and inverse up to the groups' numbering, by one stable lexsort (the groups are
-    numbered in the sorted order). NaN rows are each their own group."""
+def unique_rows(key: FloatArray) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """What ``np.unique(key, axis=0, return_index=True, return_inverse=True)`` gives for rows
+    (N, C): the index of each distinct row's first occurrence, the distinct rows in
+    lexicographic order (first column first), and each row's distinct row (N,). A stable
+    lexsort instead of numpy's sort of the rows as records, several times faster; rows with
+    NaN go to np.unique itself."""
     n = key.shape[0]
+    if n == 0 or not np.isfinite(key).all():
+        _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+        return np.asarray(first, np.intp), np.asarray(inv, np.intp).reshape(-1)
     order = np.lexsort(key.T[::-1])
     s = key[order]
-    new = np.ones(n, bool)
+    new = np.empty(n, bool)
+    new[0] = True
     new[1:] = (s[1:] != s[:-1]).any(axis=1)
-    group = np.cumsum(new) - 1
     inv = np.empty(n, np.intp)
-    inv[order] = group
-    return np.asarray(order[new], np.intp), inv
+    inv[order] = np.cumsum(new) - 1
+    return order[new], inv
 
 
 def first_failure(fails: list[NDArray[np.int16]]) -> NDArray[np.int16]:

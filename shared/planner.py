@@ -28,6 +28,7 @@ from shared.checks import (
     cog_xy,
     first_failure,
     margins_from_parts,
+    unique_rows,
 )
 from shared.contact import (
     Grid,
@@ -251,7 +252,7 @@ class Planner:
         pcost = self.checker.cost(poses)
         order = np.lexsort((np.round(np.abs(poses[:, ROLL]), 9), np.round(pcost, 12)))
         # the cheapest pose of each bucket first, the others only if those fail
-        first, _ = _unique_rows(_buckets(self.cfg, poses[order]))
+        first, _ = unique_rows(_buckets(self.cfg, poses[order]))
         lead = np.zeros(order.size, bool)
         lead[first] = True
         order = np.concatenate([order[lead], order[~lead]])
@@ -1014,33 +1015,13 @@ def _dedup_groups(
     return vf[out], gf[out]
 
 
-def _unique_rows(key: FloatArray) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-    """What ``np.unique(key, axis=0, return_index=True, return_inverse=True)`` gives for rows
-    (N, C): the index of each distinct row's first occurrence, the distinct rows in
-    lexicographic order (first column first), and each row's distinct row (N,). A stable
-    lexsort instead of numpy's sort of the rows as records, several times faster; rows with
-    NaN go to np.unique itself."""
-    n = key.shape[0]
-    if n == 0 or not np.isfinite(key).all():
-        _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
-        return np.asarray(first, np.intp), np.asarray(inv, np.intp).reshape(-1)
-    order = np.lexsort(key.T[::-1])
-    s = key[order]
-    new = np.empty(n, bool)
-    new[0] = True
-    new[1:] = (s[1:] != s[:-1]).any(axis=1)
-    inv = np.empty(n, np.intp)
-    inv[order] = np.cumsum(new) - 1
-    return order[new], inv
-
-
 _FlipperKeys = tuple[list[FloatArray], list[NDArray[np.intp]]]
 
 
 def _flipper_keys(children: FloatArray, pose_of: NDArray[np.intp]) -> _FlipperKeys:
     """Per flipper (alpha_l, alpha_r, beta_l, beta_r) of children (C, NQ) of poses
     ``pose_of`` (C,): its distinct (pose, angle rounded to 1e-9) rows (U_j, 2) in
-    ``_unique_rows``' order and each child's row (C,). All four found in one dedup, the
+    ``unique_rows``' order and each child's row (C,). All four found in one dedup, the
     flipper first in the key, so that each flipper's rows are those of its own dedup
     (``_flipper_keys_apart``, the reference)."""
     c = children.shape[0]
@@ -1051,7 +1032,7 @@ def _flipper_keys(children: FloatArray, pose_of: NDArray[np.intp]) -> _FlipperKe
             np.round(children[:, list(FLIPPERS)].T.ravel(), 9),
         ]
     )
-    first, inv = _unique_rows(key)
+    first, inv = unique_rows(key)
     uk = key[first]
     bounds = np.searchsorted(uk[:, 0], np.arange(5.0))
     rows = [uk[bounds[j] : bounds[j + 1], 1:] for j in range(4)]
@@ -1064,7 +1045,7 @@ def _option_flipper_ids(
 ) -> tuple[list[FloatArray], NDArray[np.intp]]:
     """The flippers' distinct (pose, angle rounded to 1e-9) rows of the variants
     (``_flipper_variants``) of the options ``opt`` (C0, 4, V) of C0 (parent, pose) pairs of
-    poses ``pose`` (C0,): per flipper, its rows (U_j, 2) in ``_unique_rows``' order, found
+    poses ``pose`` (C0,): per flipper, its rows (U_j, 2) in ``unique_rows``' order, found
     from the C0 V options instead of the V V C0 variants; and each variant row's row of each
     flipper (V V C0, 4). Children that are variants, with every variant a child or identical
     to one, have these rows as their ``_flipper_keys``."""
@@ -1106,10 +1087,10 @@ def _first_of_each(
     """The first of each group of identical variants in ``order`` (V V C0,), in their order
     of position there: variants are identical when their four flippers' rows ``ids``
     (V V C0, 4; flipper j's < ``sizes[j]``) are, that is, the same pose and the same rounded
-    angles. What ``_unique_rows`` of (pose, rounded angles) gives (``_first_of_each_rows``,
+    angles. What ``unique_rows`` of (pose, rounded angles) gives (``_first_of_each_rows``,
     the reference), from one integer per variant."""
     if float(np.prod(np.asarray(sizes, np.float64))) >= 2.0**62:  # one integer would overflow
-        first, _ = _unique_rows(ids[order].astype(np.float64))
+        first, _ = unique_rows(ids[order].astype(np.float64))
         return order[np.sort(first)]
     code = np.zeros(ids.shape[0], np.int64)
     for j in range(4):
@@ -1122,9 +1103,9 @@ def _first_of_each_rows(
     order: NDArray[np.intp], pose: NDArray[np.intp], ang: FloatArray
 ) -> NDArray[np.intp]:
     """``_first_of_each`` from the variants' poses (V V C0,) and flipper angles (V V C0, 4)
-    by ``_unique_rows``: the reference the tests compare with."""
+    by ``unique_rows``: the reference the tests compare with."""
     key = np.column_stack([pose[order], np.round(ang[order], 9)])
-    first, _ = _unique_rows(key)
+    first, _ = unique_rows(key)
     return order[np.sort(first)]
 
 
@@ -1135,7 +1116,7 @@ def _flipper_keys_apart(
     rows, invs = [], []
     for col in FLIPPERS:
         key = np.column_stack([pose_of, np.round(children[:, col], 9)])
-        first, inv = _unique_rows(key)
+        first, inv = unique_rows(key)
         rows.append(key[first])
         invs.append(inv)
     return rows, invs

@@ -174,9 +174,10 @@ def test_refusal_at_the_map_edge_says_the_map_may_be_too_small() -> None:
 
 @pytest.mark.parametrize("seed", range(4))
 def test_unique_rows_equals_numpy_unique(seed: int) -> None:
-    """The planner's row dedup gives np.unique(axis=0)'s first indices and inverse: keys with
-    many duplicates, -0.0 beside 0.0, one column and several, and NaN (numpy's own path)."""
-    from shared.planner import _unique_rows
+    """The row dedup of the planner and the sweeps gives np.unique(axis=0)'s first indices
+    and inverse: keys with many duplicates, -0.0 beside 0.0, one column and several, and NaN
+    (numpy's own path)."""
+    from shared.checks import unique_rows
 
     rng = np.random.default_rng(500 + seed)
     for cols in (1, 2, 6):
@@ -185,7 +186,7 @@ def test_unique_rows_equals_numpy_unique(seed: int) -> None:
         if seed == 3:
             key[::37, 0] = np.nan
         _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
-        got_first, got_inv = _unique_rows(key)
+        got_first, got_inv = unique_rows(key)
         assert np.array_equal(got_first, first)
         assert np.array_equal(got_inv, inv.reshape(-1))
 
@@ -439,18 +440,6 @@ def test_sweep_ok_checks_each_base_pose_once_and_every_flipper() -> None:
     assert not ok[: n // 2].any() and ok[n // 2 : n - 5].all() and not ok[n - 5 :].any()
 
 
-def test_first_of_equal_rows_equals_numpy_unique() -> None:
-    """``_first_of_equal_rows`` against ``np.unique``: the same groups, each row's first."""
-    from shared.checks import _first_of_equal_rows
-
-    rng = np.random.default_rng(5)
-    key = rng.integers(0, 3, (400, 6)).astype(np.float64)
-    first, inv = _first_of_equal_rows(key)
-    _, ref_first, ref_inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
-    assert np.array_equal(first, ref_first) and np.array_equal(inv, ref_inv.reshape(-1))
-    assert np.array_equal(key[first][inv], key)
-
-
 def test_exact_margins_from_pose_parts_equal_exact_margins() -> None:
     """The children's exact stability margins from their poses' base parts (evaluated once
     per pose) and their own flippers equal ``exact_margins`` of the children, bit for bit:
@@ -527,13 +516,9 @@ def test_option_flipper_ids_give_the_childrens_keys(seed: int) -> None:
     of the children themselves, bit for bit: options with repeated values (also across
     pairs of one pose) and angles equal up to the rounding, the identical children deduped
     as the planner dedups them (the first of each kept, in a random order)."""
+    from shared.checks import unique_rows
     from shared.kinematics import FLIPPERS
-    from shared.planner import (
-        _flipper_keys,
-        _flipper_variants,
-        _option_flipper_ids,
-        _unique_rows,
-    )
+    from shared.planner import _flipper_keys, _flipper_variants, _option_flipper_ids
 
     rng = np.random.default_rng(30 + seed)
     for c0, m, nv in ((1, 1, 1), (12, 3, 6), (80, 9, 6)):
@@ -543,7 +528,7 @@ def test_option_flipper_ids_give_the_childrens_keys(seed: int) -> None:
         ang, _ = _flipper_variants(opt, np.ones(opt.shape, bool))
         pose_of = np.tile(pose, nv * nv)
         order = rng.permutation(ang.shape[0])
-        first, _ = _unique_rows(np.column_stack([pose_of[order], np.round(ang[order], 9)]))
+        first, _ = unique_rows(np.column_stack([pose_of[order], np.round(ang[order], 9)]))
         slot = order[np.sort(first)]
         children = np.zeros((slot.size, 10))
         children[:, list(FLIPPERS)] = ang[slot]
@@ -560,7 +545,7 @@ def test_option_flipper_ids_give_the_childrens_keys(seed: int) -> None:
 def test_first_of_each_equals_unique_rows(seed: int) -> None:
     """The first of each group of identical flipper variants, found from one integer per
     variant (and, past the integers' range, from the rows of flipper row indices), is what
-    ``_unique_rows`` of (pose, rounded angles) gives: options repeated across pairs of one
+    ``unique_rows`` of (pose, rounded angles) gives: options repeated across pairs of one
     pose and equal up to the rounding, variants in an order with ties."""
     from shared.planner import (
         _first_of_each,
