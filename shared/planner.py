@@ -268,17 +268,19 @@ class Planner:
             sub_base = (base[0].subset(idx), base[1].subset(idx), base[2].subset(idx))
             sub_sk = sk.take(idx)
             contacts, blocked = self._flipper_contacts(sub, sub_sk)
-            children, parent, pose_of, tfail, keys = self._children(sub, contacts, blocked, prev)
-            if children.shape[0] == 0:
-                worst = max(worst, int(tfail.max()) if tfail.size else 0)
-                continue
-            a = self._assess_children(
-                sub, sub_sk, pcost[idx], sub_base, children, pose_of, tfail, keys
+            # the children that failed a transition or flipper-option check already are not
+            # assessed: their first failure is that one whatever the other checks say
+            children, parent, pose_of, worst_early, keys = self._children(
+                sub, contacts, blocked, prev
             )
             n_children += children.shape[0]
+            if children.shape[0] == 0:
+                worst = max(worst, worst_early)
+                continue
+            a = self._assess_children(sub, sub_sk, pcost[idx], sub_base, children, pose_of, keys)
             good = np.nonzero(a.fail == 0)[0]
             if good.size == 0:
-                worst = max(worst, int(a.fail.max()))
+                worst = max(worst, worst_early, int(a.fail.max()))
                 continue
             poses_of = _PoseParts(sub_sk, sub_base, pose_of)
             self._select(sel, children, parent, a, good, prev, stats, width, poses_of)
@@ -292,13 +294,13 @@ class Planner:
         base: tuple[PartEval, PartEval, PartEval],
         children: FloatArray,
         pose_of: NDArray[np.intp],
-        tfail: NDArray[np.int16],
         keys: _FlipperKeys,
     ) -> Assessment:
-        """Every configuration check of the children, from per-pose and per-flipper parts
-        (``sk``: the poses' skeletons, of which the flipper-independent points are used;
-        ``pose_cost``: the poses' ``Checker.cost``; ``keys``: the children's
-        ``_flipper_keys``)."""
+        """Every configuration check of the children (which passed their transition and
+        flipper-option checks), from per-pose and per-flipper parts (``sk``: the poses'
+        skeletons, of which the flipper-independent points are used; ``pose_cost``: the poses'
+        ``Checker.cost``; ``keys``: the children's ``_flipper_keys``; rows that no child uses
+        are evaluated too)."""
         ck = self.checker
         # each flipper's distinct (pose, angle): their segments evaluated in one call
         segs = []
@@ -311,10 +313,8 @@ class Planner:
         clear, ffail, sup_l, sup_r, margin = _combine_children_parts(
             base, flippers, invs, pose_of, cog_proj
         )
-        fail = tfail.copy()
-        rng = ck.ranges(children)
-        for extra in (rng, ffail):
-            fail = np.where(fail == 0, extra, fail).astype(np.int16)
+        fail = ck.ranges(children)
+        fail = np.where(fail == 0, ffail, fail).astype(np.int16)
         fail = np.where((fail == 0) & ~(sup_l & sup_r), CODE["support"], fail)
         fail = np.where(
             (fail == 0) & (margin < self.cfg.min_stability_margin), CODE["stability"], fail
@@ -558,18 +558,22 @@ class Planner:
         contacts: FloatArray,
         blocked: NDArray[np.bool_],
         prev: _Beam | None,
-    ) -> tuple[FloatArray, NDArray[np.intp], NDArray[np.intp], NDArray[np.int16], _FlipperKeys]:
-        """Children (C, NQ) of every (parent, pose, flipper variant): their parent and pose
-        indices, their failed transition or flipper check (0 = ok so far) and their
-        flippers' distinct (pose, angle) rows (``_flipper_keys``)."""
+    ) -> tuple[FloatArray, NDArray[np.intp], NDArray[np.intp], int, _FlipperKeys]:
+        """Children (C, NQ) of every (parent, pose, flipper variant) that pass the transition
+        and flipper-option checks: their parent and pose indices, the first failed check of
+        those that did not (0 = none failed; the code a child that fails would carry), and
+        the children's flippers' distinct (pose, angle) rows (``_flipper_keys``; rows of
+        children that failed may be among them)."""
         m = poses.shape[0]
         fl = list(FLIPPERS)
         pose_bad = np.asarray(blocked.any(axis=1), dtype=bool)
+        above = CODE["flipper_above_limit"]
         if prev is None:
-            q = poses.copy()
-            q[:, fl] = contacts
-            fail = np.where(pose_bad, CODE["flipper_above_limit"], 0).astype(np.int16)
-            return q, np.full(m, -1, np.intp), np.arange(m), fail, _flipper_keys(q, np.arange(m))
+            good = np.nonzero(~pose_bad)[0]
+            q = poses[good]
+            q[:, fl] = contacts[good]
+            worst = above if pose_bad.any() else 0
+            return q, np.full(good.size, -1, np.intp), good, worst, _flipper_keys(q, good)
         b = prev.q.shape[0]
         pi = np.repeat(np.arange(b), m)
         mi = np.tile(np.arange(m), b)
@@ -578,10 +582,17 @@ class Planner:
         qb[:, fl] = qa[:, fl]
         tfail = self.checker.transition(qa, qb)  # flipper change is 0 here: pose bounds only
         keep = tfail == 0
+        none = np.zeros(0, np.intp)
+        if not keep.any():
+            return np.zeros((0, NQ)), none, none, int(tfail[0]), ([], [])
+        # every child of a pose whose flipper touches already at its upper limit fails that
+        # check; identical children are only ever children of one pose, so dropping those
+        # poses' pairs leaves the others' children and their order as they were
+        worst = above if pose_bad[mi[keep]].any() else 0
+        keep &= ~pose_bad[mi]
         pi, mi, qa = pi[keep], mi[keep], qa[keep]
         if pi.size == 0:
-            none = np.zeros(0, np.intp)
-            return np.zeros((0, NQ)), none, none, tfail[~keep][:1], ([], [])
+            return np.zeros((0, NQ)), none, none, worst, ([], [])
         rate = self.cfg.max_step_flipper(self.robot.limits.flipper_rate)
         hi = self.robot.limits.flipper_max
         c = contacts[mi]
@@ -597,16 +608,19 @@ class Planner:
         ang, ok = _flipper_variants(opt, opt_ok)
         nvar = ang.shape[0] // pi.size
         p_, m_ = np.tile(pi, nvar), np.tile(mi, nvar)
-        f_ = np.where(ok, 0, CODE["step_flipper"])
-        f_ = np.where(pose_bad[m_], CODE["flipper_above_limit"], f_).astype(np.int16)
         # identical children (same pose and flippers from different parents): keep the one
-        # whose parent has the lowest accumulated cost
+        # whose parent has the lowest accumulated cost; it fails when that parent cannot
+        # reach its flippers within the rate
         order = _tiled_stable_order(prev.total[pi], nvar)
         rows, ids = _option_flipper_ids(opt, mi)
         sel = _first_of_each(order, ids, [r.shape[0] for r in rows])
+        sel_ok = ok[sel]
+        if not sel_ok.all():
+            worst = max(worst, CODE["step_flipper"])
+            sel = sel[sel_ok]
         q = poses[m_[sel]]
         q[:, fl] = ang[sel]
-        return q, p_[sel], m_[sel], f_[sel], (rows, [ids[sel, j] for j in range(4)])
+        return q, p_[sel], m_[sel], worst, (rows, [ids[sel, j] for j in range(4)])
 
     def _select(
         self,

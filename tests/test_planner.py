@@ -586,3 +586,128 @@ def test_tiled_stable_order_equals_argsort(seed: int) -> None:
             values[rng.random(c) < 0.1] = np.nan
         got = _tiled_stable_order(values, tiles)
         assert np.array_equal(got, _tiled_stable_order_numpy(values, tiles))
+
+
+def _children_by_enumeration(
+    planner: Planner,
+    poses: np.ndarray,
+    contacts: np.ndarray,
+    blocked: np.ndarray,
+    prev_q: np.ndarray,
+    total: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """The children of every (parent, pose, flipper variant), one at a time: the reference
+    for ``Planner._children``. Identical children (same pose, flippers equal after rounding
+    to 1e-9) keep the one of the lowest parent total (ties: the lower variant, then the
+    earlier pair); of the kept, those failing their flipper options are dropped, as are every
+    child of a pose with a flipper blocked at its upper limit and every pair failing its
+    transition. Returns children, parents, poses and the deepest failure dropped."""
+    from shared.checks import CODE
+    from shared.kinematics import FLIPPERS
+    from shared.planner import _FLIPPER_OFFSETS
+
+    fl = list(FLIPPERS)
+    lim = planner.robot.limits
+    rate = planner.cfg.max_step_flipper(lim.flipper_rate)
+    entries = []
+    first_transition_fail = 0
+    any_pair = any_blocked = False
+    for p in range(prev_q.shape[0]):
+        for m in range(poses.shape[0]):
+            qb = poses[m].copy()
+            qb[fl] = prev_q[p, fl]
+            code = int(planner.checker.transition(prev_q[p : p + 1], qb[None])[0])
+            if code != 0:
+                first_transition_fail = first_transition_fail or code
+                continue
+            any_pair = True
+            if blocked[m].any():
+                any_blocked = True
+                continue
+            pf, c = prev_q[p, fl], contacts[m]
+            opts = [np.clip(c, pf - rate, pf + rate), pf] + [pf + d for d in _FLIPPER_OFFSETS]
+            nv = len(opts)
+            for vf in range(nv):
+                for vr in range(nv):
+                    ang = np.array([opts[vf][0], opts[vf][1], opts[vr][2], opts[vr][3]])
+                    ok = all(
+                        c[j] - 1e-9 <= ang[j] <= lim.flipper_max + 1e-9
+                        and abs(ang[j] - pf[j]) <= rate + 1e-9
+                        for j in range(4)
+                    )
+                    entries.append((total[p], vf * nv + vr, p * poses.shape[0] + m, p, m, ang, ok))
+    if not any_pair:
+        return np.zeros((0, 10)), np.zeros(0, int), np.zeros(0, int), first_transition_fail
+    worst = CODE["flipper_above_limit"] if any_blocked else 0
+    entries.sort(key=lambda e: (e[0], e[1], e[2]))
+    seen = set()
+    q, parent, pose_of = [], [], []
+    for _, _, _, p, m, ang, ok in entries:
+        key = (m, *np.round(ang, 9).tolist())
+        if key in seen:
+            continue
+        seen.add(key)
+        if not ok:
+            worst = max(worst, CODE["step_flipper"])
+            continue
+        child = poses[m].copy()
+        child[fl] = ang
+        q.append(child)
+        parent.append(p)
+        pose_of.append(m)
+    return np.array(q).reshape(-1, 10), np.array(parent, int), np.array(pose_of, int), worst
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_children_equal_the_enumeration(seed: int) -> None:
+    """``Planner._children`` (parents x poses x flipper variants, deduplicated and the
+    failures dropped, in arrays) equals the enumeration of each child, bit for bit: parents
+    with tied totals and flippers a multiple of 10 deg apart (so that children of different
+    parents coincide), some poses beyond a parent's step bounds, some poses blocked. The
+    flipper keys it returns give each child's (pose, rounded angle)."""
+    from shared.kinematics import FLIPPERS
+    from shared.planner import _Beam
+
+    robot = _robot()
+    lim = robot.limits
+    planner = Planner(
+        inflate_map(load_map("flat", (0.0, 0.0), (0.4, 0.0)), robot.geometry.wheel_radius),
+        robot,
+        PlannerConfig(),
+    )
+    rng = np.random.default_rng(90 + seed)
+    b, m = (1, 1) if seed == 0 else (6, 9)
+    prev_q = np.zeros((b, 10))
+    prev_q[:, 2] = rng.uniform(0.0, 0.01, b)
+    prev_q[:, PITCH] = rng.uniform(-0.05, 0.05, b)
+    prev_q[:, list(FLIPPERS)] = rng.integers(-2, 3, (b, 4)) * math.radians(10.0)
+    total = rng.integers(0, 3, b).astype(float)
+    poses = np.full((m, 10), np.nan)
+    poses[:, :3] = 0.0
+    poses[:, 2] = rng.uniform(0.0, 0.01, m)
+    poses[:, PITCH] = rng.uniform(-0.2, 0.2, m)  # some beyond the per-step pitch bound
+    poses[:, ROLL] = 0.0
+    contacts = rng.uniform(lim.flipper_min, 0.5, (m, 4))
+    contacts[rng.random((m, 4)) < 0.3] = lim.flipper_min
+    blocked = rng.random((m, 4)) < 0.05
+    prev = _Beam(prev_q, np.zeros(b, np.intp), np.zeros(b), total)
+    q, parent, pose_of, worst, (rows, invs) = planner._children(poses, contacts, blocked, prev)
+    want_q, want_parent, want_pose, want_worst = _children_by_enumeration(
+        planner, poses, contacts, blocked, prev_q, total
+    )
+    assert np.array_equal(q, want_q, equal_nan=True)
+    assert np.array_equal(parent, want_parent)
+    assert np.array_equal(pose_of, want_pose)
+    assert worst == want_worst
+    for j, col in enumerate(FLIPPERS):
+        assert np.array_equal(rows[j][invs[j]], np.column_stack([pose_of, np.round(q[:, col], 9)]))
+    if seed:
+        assert q.shape[0] > 0 and worst != 0  # some kept, some dropped
+    # every pose blocked; every pose beyond every parent's pitch bound
+    far = poses.copy()
+    far[:, PITCH] = 1.0
+    for ps, bl in ((poses, np.ones_like(blocked)), (far, blocked)):
+        q, _, _, worst, _ = planner._children(ps, contacts, bl, prev)
+        want = _children_by_enumeration(planner, ps, contacts, bl, prev_q, total)
+        assert q.shape[0] == 0 and want[0].shape[0] == 0
+        assert worst == want[3] != 0
