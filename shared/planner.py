@@ -608,16 +608,15 @@ class Planner:
         ang, ok = _flipper_variants(opt, opt_ok)
         nvar = ang.shape[0] // pi.size
         p_, m_ = np.tile(pi, nvar), np.tile(mi, nvar)
-        # identical children (same pose and flippers from different parents): keep the one
-        # whose parent has the lowest accumulated cost; it fails when that parent cannot
-        # reach its flippers within the rate
+        # identical children (same pose and flippers from different parents): of those whose
+        # parent reaches the flippers within the rate, keep the one whose parent has the
+        # lowest accumulated cost
+        if not ok.all():
+            worst = max(worst, CODE["step_flipper"])
         order = _tiled_stable_order(prev.total[pi], nvar)
+        order = order[ok[order]]
         rows, ids = _option_flipper_ids(opt, mi)
         sel = _first_of_each(order, ids, [r.shape[0] for r in rows])
-        sel_ok = ok[sel]
-        if not sel_ok.all():
-            worst = max(worst, CODE["step_flipper"])
-            sel = sel[sel_ok]
         q = poses[m_[sel]]
         q[:, fl] = ang[sel]
         return q, p_[sel], m_[sel], worst, (rows, [ids[sel, j] for j in range(4)])

@@ -597,11 +597,11 @@ def _children_by_enumeration(
     total: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """The children of every (parent, pose, flipper variant), one at a time: the reference
-    for ``Planner._children``. Identical children (same pose, flippers equal after rounding
-    to 1e-9) keep the one of the lowest parent total (ties: the lower variant, then the
-    earlier pair); of the kept, those failing their flipper options are dropped, as are every
-    child of a pose with a flipper blocked at its upper limit and every pair failing its
-    transition. Returns children, parents, poses and the deepest failure dropped."""
+    for ``Planner._children``. Children failing their flipper options are dropped, as are
+    every child of a pose with a flipper blocked at its upper limit and every pair failing
+    its transition; of identical children (same pose, flippers equal after rounding to 1e-9)
+    the one of the lowest parent total is kept (ties: the lower variant, then the earlier
+    pair). Returns children, parents, poses and the deepest failure dropped."""
     from shared.checks import CODE
     from shared.kinematics import FLIPPERS
     from shared.planner import _FLIPPER_OFFSETS
@@ -643,13 +643,13 @@ def _children_by_enumeration(
     seen = set()
     q, parent, pose_of = [], [], []
     for _, _, _, p, m, ang, ok in entries:
+        if not ok:
+            worst = max(worst, CODE["step_flipper"])
+            continue
         key = (m, *np.round(ang, 9).tolist())
         if key in seen:
             continue
         seen.add(key)
-        if not ok:
-            worst = max(worst, CODE["step_flipper"])
-            continue
         child = poses[m].copy()
         child[fl] = ang
         q.append(child)
