@@ -615,11 +615,10 @@ class Planner:
             worst = max(worst, CODE["step_flipper"])
         order = _tiled_stable_order(prev.total[pi], nvar)
         order = order[ok[order]]
-        rows, ids = _option_flipper_ids(opt, mi)
-        sel = _first_of_each(order, ids, [r.shape[0] for r in rows])
+        sel, keys = _first_children(opt, mi, order)
         q = poses[m_[sel]]
         q[:, fl] = ang[sel]
-        return q, p_[sel], m_[sel], worst, (rows, [ids[sel, j] for j in range(4)])
+        return q, p_[sel], m_[sel], worst, keys
 
     def _select(
         self,
@@ -1051,6 +1050,42 @@ def _flipper_keys(children: FloatArray, pose_of: NDArray[np.intp]) -> _FlipperKe
     rows = [uk[bounds[j] : bounds[j + 1], 1:] for j in range(4)]
     invs = [inv[j * c : (j + 1) * c] - bounds[j] for j in range(4)]
     return rows, invs
+
+
+def _first_children(
+    opt: FloatArray, pose: NDArray[np.intp], order: NDArray[np.intp]
+) -> tuple[NDArray[np.intp], _FlipperKeys]:
+    """The first of each kind of the variants (``_flipper_variants``) of the options ``opt``
+    (C0, 4, V) of C0 (parent, pose) pairs of poses ``pose`` (C0,), taken in ``order`` (a
+    sequence of variant slots), and their flipper keys: the slots ``_first_of_each`` chooses
+    (K,) and, per flipper, the rows of ``_option_flipper_ids`` (U_j, 2) with each chosen
+    slot's row (K,). Compiled loops (``shared.planner_kernels.option_rows_kernel`` and
+    ``first_variants_kernel``); those two functions are the reference, and take over where
+    an angle is not finite or the rows' product would overflow one integer."""
+    from shared.planner_kernels import first_variants_kernel, option_rows_kernel
+
+    c0, _, nv = opt.shape
+    opt_r = np.round(opt, 9)
+    n = c0 * nv
+    order = np.ascontiguousarray(order, np.intp)
+    if np.isfinite(opt_r).all():
+        rows_pose = np.empty((4, n))
+        rows_ang = np.empty((4, n))
+        counts = np.empty(4, np.int64)
+        inv = np.empty((4, n), np.intp)
+        option_rows_kernel(np.asarray(pose, np.float64), opt_r, rows_pose, rows_ang, counts, inv)
+        if float(np.prod(counts.astype(np.float64))) < 2.0**62:
+            out = np.empty(order.size, np.intp)
+            out_ids = np.empty((order.size, 4), np.intp)
+            k = first_variants_kernel(order, inv, counts, c0, nv, out, out_ids)
+            rows = [
+                np.column_stack([rows_pose[j, : counts[j]], rows_ang[j, : counts[j]]])
+                for j in range(4)
+            ]
+            return out[:k], (rows, [out_ids[:k, j] for j in range(4)])
+    rows, ids = _option_flipper_ids(opt, pose)
+    sel = _first_of_each(order, ids, [r.shape[0] for r in rows])
+    return sel, (rows, [ids[sel, j] for j in range(4)])
 
 
 def _option_flipper_ids(

@@ -572,6 +572,36 @@ def test_first_of_each_equals_unique_rows(seed: int) -> None:
 
 
 @pytest.mark.parametrize("seed", range(4))
+def test_first_children_equal_the_references(seed: int) -> None:
+    """The compiled first-of-each and flipper keys of the children equal those of
+    ``_option_flipper_ids`` and ``_first_of_each`` (both tested against ``unique_rows``
+    above) bit for bit: repeated options, angles equal up to the rounding, -0.0 beside 0.0,
+    a subset of the slots in an order with ties; and an infinite angle, which the references
+    take."""
+    from shared.planner import _first_children, _first_of_each, _option_flipper_ids
+
+    rng = np.random.default_rng(190 + seed)
+    for c0, m, nv in ((1, 1, 1), (12, 3, 6), (90, 7, 6)):
+        opt = rng.integers(-3, 4, (c0, 4, nv)) * 0.1
+        opt[rng.random(opt.shape) < 0.2] += 1e-12
+        opt[rng.random(opt.shape) < 0.05] = -0.0
+        if seed == 3:
+            opt[0, 1, 0] = np.inf
+        pose = rng.integers(0, m, c0)
+        slots = np.argsort(rng.integers(0, 5, nv * nv * c0), kind="stable")
+        order = slots[rng.random(slots.size) < 0.7]
+        sel, (rows, ids) = _first_children(opt, pose, order)
+        want_rows, want_ids = _option_flipper_ids(opt, pose)
+        want = _first_of_each(order, want_ids, [r.shape[0] for r in want_rows])
+        assert np.array_equal(sel, want)
+        for j in range(4):
+            assert rows[j].shape == want_rows[j].shape
+            assert np.array_equal(rows[j].view(np.int64), want_rows[j].view(np.int64))  # bits
+            assert np.array_equal(ids[j], want_ids[want, j])
+        assert c0 == 1 or sel.size < order.size
+
+
+@pytest.mark.parametrize("seed", range(4))
 def test_tiled_stable_order_equals_argsort(seed: int) -> None:
     """The children's order by their parents' accumulated cost, from the parents' order
     alone, is numpy's stable argsort of the tiled costs: many ties, -0.0 beside 0.0, one
