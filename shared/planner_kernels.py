@@ -113,11 +113,11 @@ def first_variants_kernel(
         variant = s // c0
         front = pair * nv + variant // nv
         rear = pair * nv + variant % nv
-        k = np.int64(inv[0, front])
-        k = k * counts[1] + inv[1, front]
-        k = k * counts[2] + inv[2, rear]
-        k = k * counts[3] + inv[3, rear]
-        code[t] = k
+        key = np.int64(inv[0, front])
+        key = key * counts[1] + inv[1, front]
+        key = key * counts[2] + inv[2, rear]
+        key = key * counts[3] + inv[3, rear]
+        code[t] = key
     by_code = np.argsort(code, kind="mergesort")
     keep = np.zeros(n, np.bool_)
     for t in range(n):
