@@ -95,6 +95,10 @@ class Checker:
         self.belly_b = np.linspace(0.0, 1.0, n_lines)[1:-1]  # across, left -> right
         ang = np.linspace(0.0, 2 * np.pi, cfg.stability_directions, endpoint=False)
         self.dirs = np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (K, 2)
+        self._dirs_c = np.ascontiguousarray(self.dirs)
+        self._codes = np.array(
+            [CODE["clearance"], CODE["unknown_cell"], CODE["outside_map"]], np.int16
+        )
         self.cost_t = np.linspace(0.0, 1.0, cfg.cost_points)
 
     # ----------------------------------------------------------------------------------------
@@ -106,21 +110,56 @@ class Checker:
         self, segments: list[tuple[FloatArray, FloatArray, int]], support: bool = True
     ) -> list[PartEval]:
         """``part`` of each (a, b, group) of ``segments``, the segments of all evaluated in
-        one ``segment_gaps`` call (each segment's result is its own: the same as apart);
-        without ``support``, the parts' support functions are left out ((U, 0))."""
-        a = np.concatenate([np.asarray(s[0], np.float64).reshape(-1, 3) for s in segments])
-        b = np.concatenate([np.asarray(s[1], np.float64).reshape(-1, 3) for s in segments])
-        sg = segment_gaps(self.grid, a, b, self.cfg.eps)
+        one ``segment_gaps`` call (each segment's result is its own: the same as apart) and
+        reduced to parts in one compiled loop (``shared.parts_kernels.parts_kernel``: what
+        ``_part_eval`` gives, to the bit); without ``support``, the parts' support functions
+        are left out ((U, 0))."""
+        from shared.parts_kernels import parts_kernel
+
+        pts_a = [np.asarray(s[0], np.float64).reshape(-1, 3) for s in segments]
+        pts_b = [np.asarray(s[1], np.float64).reshape(-1, 3) for s in segments]
+        sg = segment_gaps(self.grid, np.concatenate(pts_a), np.concatenate(pts_b), self.cfg.eps)
+        sizes = [p.shape[0] for p in pts_a]
+        groups = [int(s[2]) for s in segments]
+        rows = [n // g for n, g in zip(sizes, groups, strict=True)]
+        seg_start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.intp)
+        row_start = np.concatenate([[0], np.cumsum(rows)]).astype(np.intp)
+        n_rows = int(row_start[-1])
+        clear = np.empty(n_rows)
+        fail = np.empty(n_rows, np.int16)
+        touching = np.empty(n_rows, bool)
+        sup = np.empty((n_rows, self.dirs.shape[0]) if support else (1, self.dirs.shape[0]))
+        parts_kernel(
+            sg.min_gap,
+            sg.unknown,
+            sg.outside,
+            sg.touch_xy,
+            sg.touch,
+            seg_start,
+            np.asarray(groups, np.intp),
+            row_start,
+            np.full(len(segments), support),
+            float(self.cfg.tol),
+            self._codes,
+            self._dirs_c,
+            clear,
+            fail,
+            touching,
+            sup,
+        )
         out = []
-        start = 0
-        for sa, _, group in segments:
-            stop = start + np.asarray(sa).reshape(-1, 3).shape[0]
-            sl = slice(start, stop)
-            part_sg = SegmentGaps(
-                sg.min_gap[sl], sg.unknown[sl], sg.outside[sl], sg.touch_xy[sl], sg.touch[sl]
+        for p, (u, g) in enumerate(zip(rows, groups, strict=True)):
+            r, s = slice(row_start[p], row_start[p + 1]), slice(seg_start[p], seg_start[p + 1])
+            out.append(
+                PartEval(
+                    clear[r],
+                    fail[r],
+                    touching[r],
+                    sup[r] if support else np.zeros((u, 0)),
+                    sg.touch_xy[s].reshape(u, 2 * g, 2),
+                    sg.touch[s].reshape(u, 2 * g),
+                )
             )
-            out.append(self._part_eval(part_sg, group, support))
-            start = stop
         return out
 
     def _part_eval(self, sg: SegmentGaps, group: int, support: bool = True) -> PartEval:
@@ -156,7 +195,7 @@ class Checker:
         out = np.full((xy.shape[0], self.dirs.shape[0]), -np.inf)
         iu, ip = np.nonzero(mask)
         if iu.size:
-            proj = np.ascontiguousarray(xy[iu, ip] @ self.dirs.T)
+            proj = np.ascontiguousarray(_project(xy[iu, ip], self.dirs))
             group_max_kernel(proj, iu.astype(np.intp), out)
         return out
 
@@ -165,7 +204,7 @@ class Checker:
         out = np.full((xy.shape[0], self.dirs.shape[0]), -np.inf)
         iu, ip = np.nonzero(mask)
         if iu.size:
-            proj = xy[iu, ip] @ self.dirs.T
+            proj = _project(xy[iu, ip], self.dirs)
             starts = np.flatnonzero(np.r_[True, iu[1:] != iu[:-1]])
             out[iu[starts]] = np.maximum.reduceat(proj, starts, axis=0)
         return out
@@ -391,6 +430,12 @@ class Checker:
 
 
 # ------------------------------------------------------------------------------------------------
+
+
+def _project(pts: FloatArray, dirs: FloatArray) -> FloatArray:
+    """Points (M, 2) projected on directions (K, 2): (M, K), each x cos + y sin in that order
+    (a matmul would fuse the multiply-add in some entries and not others)."""
+    return np.asarray(pts[:, 0:1] * dirs[:, 0] + pts[:, 1:2] * dirs[:, 1])
 
 
 def unique_rows(key: FloatArray) -> tuple[NDArray[np.intp], NDArray[np.intp]]:

@@ -741,3 +741,74 @@ def test_children_equal_the_enumeration(seed: int) -> None:
         want = _children_by_enumeration(planner, ps, contacts, bl, prev_q, total)
         assert q.shape[0] == 0 and want[0].shape[0] == 0
         assert worst == want[3] != 0
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_parts_kernel_equals_part_eval(seed: int) -> None:
+    """The compiled reduction of segments' gaps to parts equals ``Checker._part_eval`` of
+    each part (numpy, one part at a time), bit for bit: random gaps with NaN among them,
+    segments both unknown and outside, touching points on and off, parts of 1, 2 and 39
+    segments per configuration, with and without the support function, and a part of no
+    configuration."""
+    from shared.checks import SegmentGaps as _Gaps
+    from shared.parts_kernels import parts_kernel
+
+    robot = _robot()
+    emap = load_map("flat", (0.0, 0.0), (0.4, 0.0))
+    inflated = inflate_map(emap, robot.geometry.wheel_radius)
+    grid = Grid(np.asarray(inflated.heights), inflated.resolution, inflated.origin)
+    ck = Checker(grid, robot, PlannerConfig())
+    rng = np.random.default_rng(210 + seed)
+    layout = [(7, 1), (5, 2), (0, 3), (4, 39), (9, 1)]  # (configurations, group)
+    n = sum(u * g for u, g in layout)
+    gap = rng.normal(0.0, 0.004, n)
+    gap[rng.random(n) < 0.05] = np.nan
+    unknown = rng.random(n) < 0.1
+    outside = rng.random(n) < 0.1
+    touch_xy = rng.uniform(-1.0, 1.0, (n, 2, 2))
+    t = rng.random(n) < 0.1
+    touch = np.stack([t, t], axis=1)
+    touch[rng.random(n) < 0.2, 1] = False
+    touch[rng.random(n) < 0.2, 0] = False
+    touch[7:9] = [[False, False], [False, True]]  # a pair touching only at its second's end
+    sizes = [u * g for u, g in layout]
+    seg_start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.intp)
+    row_start = np.concatenate([[0], np.cumsum([u for u, _ in layout])]).astype(np.intp)
+    for support in (True, False):
+        r_n = int(row_start[-1])
+        clear, fail = np.empty(r_n), np.empty(r_n, np.int16)
+        touching, sup = np.empty(r_n, bool), np.full((r_n, ck.dirs.shape[0]), 7.0)
+        parts_kernel(
+            gap,
+            unknown,
+            outside,
+            touch_xy,
+            touch,
+            seg_start,
+            np.array([g for _, g in layout], np.intp),
+            row_start,
+            np.full(len(layout), support),
+            ck.cfg.tol,
+            ck._codes,
+            ck._dirs_c,
+            clear,
+            fail,
+            touching,
+            sup,
+        )
+        for p, (u, g) in enumerate(layout):
+            s, r = slice(seg_start[p], seg_start[p + 1]), slice(row_start[p], row_start[p + 1])
+            if u == 0:  # nothing to compare (numpy's reshape of an empty part fails)
+                continue
+            sg = _Gaps(gap[s], unknown[s], outside[s], touch_xy[s], touch[s])
+            want = ck._part_eval(sg, g, support)
+            assert np.array_equal(clear[r], want.clearance, equal_nan=True)
+            assert np.array_equal(fail[r], want.fail)
+            assert np.array_equal(touching[r], want.touch)
+            if support:
+                assert np.array_equal(sup[r], want.support)
+            else:
+                assert (sup == 7.0).all()  # left as it was
+    assert np.isnan(clear).any() and (fail == CHECKS.index("outside_map") + 1).any()
+    assert (fail == CHECKS.index("unknown_cell") + 1).any()
+    assert (fail == CHECKS.index("clearance") + 1).any() and (fail == 0).any()
