@@ -36,6 +36,9 @@ class Grid:
     _levels: dict[int, FloatArray] = field(
         default_factory=dict, init=False, repr=False, compare=False
     )
+    _args: list[tuple[FloatArray, float, float, float]] = field(
+        default_factory=list, init=False, repr=False, compare=False
+    )
 
     def blocks(self, size: int = BLOCK) -> FloatArray:
         """``block_max`` of ``d``, computed on first use for each block size."""
@@ -329,9 +332,11 @@ def _grid_args(grid: Grid) -> tuple[FloatArray, float, float, float]:
     """The kernels' first four arguments: the heights as a read-only C-contiguous float64
     view (a copy only when not already so: always the same array type, so each kernel is
     compiled once), the resolution and the origin."""
-    d = np.ascontiguousarray(grid.d, dtype=np.float64).view()
-    d.flags.writeable = False
-    return d, float(grid.resolution), float(grid.origin[0]), float(grid.origin[1])
+    if not grid._args:  # once per grid: its heights do not change
+        d = np.ascontiguousarray(grid.d, dtype=np.float64).view()
+        d.flags.writeable = False
+        grid._args.append((d, float(grid.resolution), float(grid.origin[0]), float(grid.origin[1])))
+    return grid._args[0]
 
 
 def _owned(x: FloatArray, shape: tuple[int, ...]) -> FloatArray:

@@ -10,6 +10,7 @@ Arrays of configurations have shape (..., NQ).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -47,19 +48,44 @@ def rotation(yaw: FloatArray, pitch: FloatArray, roll: FloatArray) -> FloatArray
 
 @dataclass(frozen=True)
 class Skeleton:
-    """Skeleton points of configurations, each (..., 3) in the world frame."""
+    """Skeleton points of configurations, each (..., 3) in the world frame. The flipper
+    tips (l0, r0, l3, r3) are computed when first asked for, from the flipper angles (...,)
+    and lengths kept here: most users need only the base's points and axes."""
 
     l2: FloatArray
     r2: FloatArray
     l1: FloatArray
     r1: FloatArray
-    l0: FloatArray
-    r0: FloatArray
-    l3: FloatArray
-    r3: FloatArray
     x_b: FloatArray
     y_b: FloatArray
     z_b: FloatArray
+    angles: FloatArray  # (..., 4): alpha_l, alpha_r, beta_l, beta_r
+    front_length: float
+    rear_length: float
+
+    def _front(self, p1: FloatArray, a: FloatArray) -> FloatArray:
+        xb, zb = self.x_b, self.z_b
+        return p1 + self.front_length * (np.cos(a)[..., None] * xb + np.sin(a)[..., None] * zb)
+
+    def _rear(self, p2: FloatArray, b: FloatArray) -> FloatArray:
+        xb, zb = self.x_b, self.z_b
+        return p2 + self.rear_length * (-np.cos(b)[..., None] * xb + np.sin(b)[..., None] * zb)
+
+    @cached_property
+    def l0(self) -> FloatArray:
+        return self._front(self.l1, self.angles[..., 0])
+
+    @cached_property
+    def r0(self) -> FloatArray:
+        return self._front(self.r1, self.angles[..., 1])
+
+    @cached_property
+    def l3(self) -> FloatArray:
+        return self._rear(self.l2, self.angles[..., 2])
+
+    @cached_property
+    def r3(self) -> FloatArray:
+        return self._rear(self.r2, self.angles[..., 3])
 
     def take(self, idx: NDArray[np.intp] | NDArray[np.bool_]) -> Skeleton:
         """The skeletons of the configurations ``idx`` (indices or a mask over the first
@@ -69,13 +95,12 @@ class Skeleton:
             self.r2[idx],
             self.l1[idx],
             self.r1[idx],
-            self.l0[idx],
-            self.r0[idx],
-            self.l3[idx],
-            self.r3[idx],
             self.x_b[idx],
             self.y_b[idx],
             self.z_b[idx],
+            self.angles[idx],
+            self.front_length,
+            self.rear_length,
         )
 
 
@@ -91,25 +116,17 @@ def skeleton(q: FloatArray, robot: RobotModel) -> Skeleton:
     r2 = o - half * yb
     l1 = l2 + g.base_length * xb
     r1 = r2 + g.base_length * xb
-
-    def front(p1: FloatArray, a: FloatArray) -> FloatArray:
-        return p1 + g.front_flipper_length * (np.cos(a)[..., None] * xb + np.sin(a)[..., None] * zb)
-
-    def rear(p2: FloatArray, b: FloatArray) -> FloatArray:
-        return p2 + g.rear_flipper_length * (-np.cos(b)[..., None] * xb + np.sin(b)[..., None] * zb)
-
     return Skeleton(
         l2=l2,
         r2=r2,
         l1=l1,
         r1=r1,
-        l0=front(l1, q[..., ALPHA_L]),
-        r0=front(r1, q[..., ALPHA_R]),
-        l3=rear(l2, q[..., BETA_L]),
-        r3=rear(r2, q[..., BETA_R]),
         x_b=xb,
         y_b=yb,
         z_b=zb,
+        angles=np.array(q[..., ALPHA_L : BETA_R + 1]),  # a copy: q may change later
+        front_length=g.front_flipper_length,
+        rear_length=g.rear_flipper_length,
     )
 
 
