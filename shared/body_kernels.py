@@ -68,3 +68,27 @@ def body_segments_kernel(
             b[f0 + 2, k] = l2[k] + rear_length * (-cf[i, 2] * xb + sf[i, 2] * zb)
             a[f0 + 3, k] = r2[k]
             b[f0 + 3, k] = r2[k] + rear_length * (-cf[i, 3] * xb + sf[i, 3] * zb)
+
+
+@njit(cache=True, nogil=True)
+def rotation_kernel(
+    cy: np.ndarray,
+    sy: np.ndarray,
+    cp: np.ndarray,
+    sp: np.ndarray,
+    cr: np.ndarray,
+    sr: np.ndarray,
+    r: np.ndarray,
+) -> None:
+    """``shared.kinematics.rotation`` from the cosines and sines (N,) of yaw, pitch and
+    roll: writes r (N, 3, 3), each entry the reference's products in its order."""
+    for i in range(cy.shape[0]):
+        r[i, 0, 0] = cy[i] * cp[i]
+        r[i, 0, 1] = cy[i] * sp[i] * sr[i] - sy[i] * cr[i]
+        r[i, 0, 2] = cy[i] * sp[i] * cr[i] + sy[i] * sr[i]
+        r[i, 1, 0] = sy[i] * cp[i]
+        r[i, 1, 1] = sy[i] * sp[i] * sr[i] + cy[i] * cr[i]
+        r[i, 1, 2] = sy[i] * sp[i] * cr[i] - cy[i] * sr[i]
+        r[i, 2, 0] = -sp[i]
+        r[i, 2, 1] = cp[i] * sr[i]
+        r[i, 2, 2] = cp[i] * cr[i]

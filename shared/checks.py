@@ -20,7 +20,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.contact import Grid, SegmentGaps, segment_gaps, segments_clear
-from shared.kinematics import FLIPPERS, OX, OZ, PITCH, ROLL, YAW, Skeleton, rotation, skeleton
+from shared.kinematics import (
+    FLIPPERS,
+    OX,
+    OZ,
+    PITCH,
+    ROLL,
+    YAW,
+    Skeleton,
+    rotation_rows,
+    skeleton,
+)
 from shared.planner_config import PlannerConfig
 from shared.robot import RobotModel
 
@@ -302,7 +312,7 @@ class Checker:
 
     def cost(self, q: FloatArray) -> FloatArray:
         """Sum over points of the base's middle line of (D - z)^2 (METHOD 5, step 4)."""
-        rot = rotation(q[:, YAW], q[:, PITCH], q[:, ROLL])
+        rot = rotation_rows(q[:, YAW], q[:, PITCH], q[:, ROLL])
         o = q[:, OX : OZ + 1]
         length = self.robot.geometry.base_length
         line = o[:, None, :] + (self.cost_t[None, :, None] * length) * rot[:, None, :, 0]
@@ -353,7 +363,7 @@ class Checker:
 
         q = np.asarray(q, np.float64).reshape(-1, q.shape[-1])
         g = self.robot.geometry
-        rot = np.ascontiguousarray(rotation(q[:, YAW], q[:, PITCH], q[:, ROLL]))
+        rot = np.ascontiguousarray(rotation_rows(q[:, YAW], q[:, PITCH], q[:, ROLL]))
         fl = q[:, list(FLIPPERS)]
         per = 2 + self.belly_b.size + 4
         a = np.empty((q.shape[0] * per, 3))
@@ -468,7 +478,7 @@ def first_failure(fails: list[NDArray[np.int16]]) -> NDArray[np.int16]:
 
 def cog_xy(ck: Checker, q: FloatArray) -> FloatArray:
     """Ground projection (N, 2) of the centre of gravity."""
-    rot = rotation(q[:, YAW], q[:, PITCH], q[:, ROLL])
+    rot = rotation_rows(q[:, YAW], q[:, PITCH], q[:, ROLL])
     cog = q[:, OX : OZ + 1] + np.einsum("nij,j->ni", rot, np.asarray(ck.robot.cog_body))
     return np.asarray(cog[:, :2])
 

@@ -742,8 +742,22 @@ def warm_up() -> float:
 
     flipper_variants_kernel(np.zeros((1, 4, 1)), np.ones((1, 4, 1), bool), np.empty((1, 4)), yes)
     tiled_order_kernel(none, np.array([0, 1], np.intp), 1, np.empty(1, np.intp))
-    from shared.body_kernels import body_segments_kernel
+    from shared.body_kernels import body_segments_kernel, rotation_kernel
 
+    rotation_kernel(one, one, one, one, one, one, np.empty((1, 3, 3)))
+    from shared.planner_kernels import first_variants_kernel, option_rows_kernel
+
+    counts, inv = np.ones(4, np.int64), np.zeros((4, 1), np.intp)
+    rows4 = np.empty((4, 1))
+    option_rows_kernel(np.zeros(1), np.zeros((1, 4, 1)), rows4, rows4.copy(), counts, inv)
+    first_variants_kernel(none, inv, counts, 1, 1, np.empty(1, np.intp), np.empty((1, 4), np.intp))
+    from shared.parts_kernels import parts_kernel
+
+    parts_kernel(
+        one, yes, yes, np.zeros((1, 2, 2)), np.ones((1, 2), bool), np.array([0, 1], np.intp),
+        np.ones(1, np.intp), np.array([0, 1], np.intp), yes, 0.002, np.ones(3, np.int16),
+        k, np.empty(1), np.empty(1, np.int16), np.empty(1, bool), np.empty((1, 1)),
+    )  # fmt: skip
     seg = np.empty((7, 3))
     body_segments_kernel(
         np.zeros((1, 3)), np.eye(3)[None], np.ones((1, 4)), np.zeros((1, 4)),

@@ -46,6 +46,25 @@ def rotation(yaw: FloatArray, pitch: FloatArray, roll: FloatArray) -> FloatArray
     return r
 
 
+def rotation_rows(yaw: FloatArray, pitch: FloatArray, roll: FloatArray) -> FloatArray:
+    """``rotation`` of N configurations' angles (N,) each: (N, 3, 3), the same to the bit,
+    the products in a compiled loop (``shared.body_kernels.rotation_kernel``; the cosines
+    and sines stay numpy's). For the planner's many small batches; other shapes go to
+    ``rotation``."""
+    yaw, pitch, roll = np.asarray(yaw), np.asarray(pitch), np.asarray(roll)
+    if not (yaw.ndim == 1 and yaw.shape == pitch.shape == roll.shape):
+        return rotation(yaw, pitch, roll)
+    from shared.body_kernels import rotation_kernel
+
+    r = np.empty(yaw.shape + (3, 3))
+    f = np.float64
+    cy, sy = np.asarray(np.cos(yaw), f), np.asarray(np.sin(yaw), f)
+    cp, sp = np.asarray(np.cos(pitch), f), np.asarray(np.sin(pitch), f)
+    cr, sr = np.asarray(np.cos(roll), f), np.asarray(np.sin(roll), f)
+    rotation_kernel(cy, sy, cp, sp, cr, sr, r)
+    return r
+
+
 @dataclass(frozen=True)
 class Skeleton:
     """Skeleton points of configurations, each (..., 3) in the world frame. The flipper
@@ -108,7 +127,7 @@ def skeleton(q: FloatArray, robot: RobotModel) -> Skeleton:
     """Skeleton points S_s0..S_s3 of configurations ``q`` (..., NQ)."""
     g = robot.geometry
     q = np.asarray(q, dtype=np.float64)
-    rot = rotation(q[..., YAW], q[..., PITCH], q[..., ROLL])
+    rot = rotation_rows(q[..., YAW], q[..., PITCH], q[..., ROLL])
     xb, yb, zb = rot[..., :, 0], rot[..., :, 1], rot[..., :, 2]
     o = q[..., OX : OZ + 1]
     half = 0.5 * g.track_separation
@@ -139,5 +158,5 @@ def origin_from_reference(
     robot: RobotModel,
 ) -> FloatArray:
     """O (S_middle,2) from the reference side's S2 (side +1 = left, -1 = right); (..., 3)."""
-    yb = rotation(yaw, pitch, roll)[..., :, 1]
+    yb = rotation_rows(yaw, pitch, roll)[..., :, 1]
     return p_ref - side * 0.5 * robot.geometry.track_separation * yb

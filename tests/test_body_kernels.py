@@ -50,3 +50,22 @@ def test_body_segments_equal_numpy_bit_for_bit(n: int, resolution: float) -> Non
         assert np.array_equal(a, ra) and np.array_equal(b, rb)
         # and they are the body: the left track from S_l2, 0.5 * separation left of O
         assert np.allclose(np.linalg.norm(b[::per] - a[::per], axis=1), model.geometry.base_length)
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 300])
+def test_rotation_rows_equal_rotation_bit_for_bit(n: int) -> None:
+    """The compiled rotation of N configurations is ``rotation``'s, bit for bit (angles over
+    several turns, exact zeros and -0.0, a strided column as input); other shapes go to
+    ``rotation`` itself."""
+    from shared.kinematics import rotation, rotation_rows
+
+    rng = np.random.default_rng(40 + n)
+    q = rng.uniform(-7.0, 7.0, (n, 10))
+    q[rng.random((n, 10)) < 0.1] = 0.0
+    q[rng.random((n, 10)) < 0.05] = -0.0
+    yaw, pitch, roll = q[:, 3], q[:, 4], q[:, 5]  # strided views
+    got, want = rotation_rows(yaw, pitch, roll), rotation(yaw, pitch, roll)
+    assert got.shape == (n, 3, 3)
+    assert np.array_equal(got.view(np.int64), want.view(np.int64))
+    grid = rng.uniform(-1, 1, (3, n))
+    assert np.array_equal(rotation_rows(grid, grid, grid), rotation(grid, grid, grid))
