@@ -122,8 +122,8 @@ class Checker:
         """``part`` of each (a, b, group) of ``segments``, the segments of all evaluated in
         one ``segment_gaps`` call (each segment's result is its own: the same as apart) and
         reduced to parts in one compiled loop (``shared.parts_kernels.parts_kernel``: what
-        ``_part_eval`` gives, to the bit); without ``support``, the parts' support functions
-        are left out ((U, 0))."""
+        ``_part_eval`` gives, to the bit but for the sign of a zero clearance); without
+        ``support``, the parts' support functions are left out ((U, 0))."""
         from shared.parts_kernels import parts_kernel
 
         pts_a = [np.asarray(s[0], np.float64).reshape(-1, 3) for s in segments]

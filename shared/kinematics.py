@@ -49,10 +49,11 @@ def rotation(yaw: FloatArray, pitch: FloatArray, roll: FloatArray) -> FloatArray
 def rotation_rows(yaw: FloatArray, pitch: FloatArray, roll: FloatArray) -> FloatArray:
     """``rotation`` of N configurations' angles (N,) each: (N, 3, 3), the same to the bit,
     the products in a compiled loop (``shared.body_kernels.rotation_kernel``; the cosines
-    and sines stay numpy's). For the planner's many small batches; other shapes go to
-    ``rotation``."""
+    and sines stay numpy's). For the planner's many small batches of float64 angles; other
+    shapes and types go to ``rotation``."""
     yaw, pitch, roll = np.asarray(yaw), np.asarray(pitch), np.asarray(roll)
-    if not (yaw.ndim == 1 and yaw.shape == pitch.shape == roll.shape):
+    same = yaw.ndim == 1 and yaw.shape == pitch.shape == roll.shape
+    if not (same and yaw.dtype == pitch.dtype == roll.dtype == np.float64):
         return rotation(yaw, pitch, roll)
     from shared.body_kernels import rotation_kernel
 

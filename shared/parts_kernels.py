@@ -6,7 +6,10 @@ time: each configuration's clearance (the minimum gap over its segments, NaN whe
 its failed check (outside the map before an unknown cell before clearance), whether it
 touches, and the support function of its touching points over the checker's directions. It
 only compares and copies values, and projects each point as x cos + y sin in that order (no
-fused multiply-add), as the numpy form does: the results are the same to the last bit.
+fused multiply-add), as the numpy form does: the results are the same to the last bit, but
+for the sign of a zero clearance where a configuration's gaps hold both +0.0 and -0.0 (the
+loop keeps the first; which one numpy's minimum returns depends on its implementation).
+Either compares equal, so no check's verdict depends on it.
 """
 
 from __future__ import annotations

@@ -69,3 +69,48 @@ def test_rotation_rows_equal_rotation_bit_for_bit(n: int) -> None:
     assert np.array_equal(got.view(np.int64), want.view(np.int64))
     grid = rng.uniform(-1, 1, (3, n))
     assert np.array_equal(rotation_rows(grid, grid, grid), rotation(grid, grid, grid))
+
+
+def test_lazy_flipper_tips_are_the_skeleton_formulas() -> None:
+    """A skeleton's flipper tips, computed when first asked for (also after ``take``), are
+    S1 + L_front (cos alpha x_B + sin alpha z_B) and S2 + L_rear (-cos beta x_B + sin beta
+    z_B), with the front and rear lengths apart (a robot whose two differ), bit for bit; and
+    a configuration changed after ``skeleton`` does not change them."""
+    from shared.kinematics import ALPHA_L, ALPHA_R, BETA_L, BETA_R, rotation, skeleton
+    from shared.robot import load_robot
+
+    base = load_robot()
+    geometry = base.geometry.model_copy(
+        update={"front_flipper_length": 0.11, "rear_flipper_length": 0.17}
+    )
+    robot = base.model_copy(update={"geometry": geometry})
+    rng = np.random.default_rng(3)
+    q = rng.uniform(-1.0, 1.0, (9, 10))
+    sk = skeleton(q, robot)
+    rot = rotation(q[:, 3], q[:, 4], q[:, 5])
+    xb, zb = rot[:, :, 0], rot[:, :, 2]
+
+    def tip(p: np.ndarray, a: np.ndarray, length: float, sgn: float) -> np.ndarray:
+        return p + length * (sgn * np.cos(a)[:, None] * xb + np.sin(a)[:, None] * zb)
+
+    want = {
+        "l0": tip(sk.l1, q[:, ALPHA_L], 0.11, 1.0),
+        "r0": tip(sk.r1, q[:, ALPHA_R], 0.11, 1.0),
+        "l3": tip(sk.l2, q[:, BETA_L], 0.17, -1.0),
+        "r3": tip(sk.r2, q[:, BETA_R], 0.17, -1.0),
+    }
+    q[:, 6:] = 0.0  # after skeleton(): must not matter
+    idx = np.array([4, 0, 4])
+    taken = sk.take(idx)
+    for name, w in want.items():
+        assert np.array_equal(getattr(sk, name), w), name
+        assert np.array_equal(getattr(taken, name), w[idx]), name
+
+
+def test_rotation_rows_takes_other_types_to_rotation() -> None:
+    """float32 angles go to ``rotation`` (which multiplies in float32), not to the float64
+    loop."""
+    from shared.kinematics import rotation, rotation_rows
+
+    a = np.linspace(-3.0, 3.0, 11, dtype=np.float32)
+    assert np.array_equal(rotation_rows(a, a, a), rotation(a, a, a))

@@ -571,6 +571,10 @@ def test_first_of_each_equals_unique_rows(seed: int) -> None:
         assert c0 == 1 or want.size < ang.shape[0]  # identical variants were dropped
 
 
+def _no_reference(*args: object) -> None:
+    raise AssertionError("the reference was called where the compiled path should be")
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_first_children_equal_the_references(seed: int) -> None:
     """The compiled first-of-each and flipper keys of the children equal those of
@@ -590,7 +594,13 @@ def test_first_children_equal_the_references(seed: int) -> None:
         pose = rng.integers(0, m, c0)
         slots = np.argsort(rng.integers(0, 5, nv * nv * c0), kind="stable")
         order = slots[rng.random(slots.size) < 0.7]
-        sel, (rows, ids) = _first_children(opt, pose, order)
+        if seed == 3:
+            sel, (rows, ids) = _first_children(opt, pose, order)
+        else:  # the compiled path, not the references
+            with pytest.MonkeyPatch.context() as mp:
+                mp.setattr("shared.planner._option_flipper_ids", _no_reference)
+                mp.setattr("shared.planner._first_of_each", _no_reference)
+                sel, (rows, ids) = _first_children(opt, pose, order)
         want_rows, want_ids = _option_flipper_ids(opt, pose)
         want = _first_of_each(order, want_ids, [r.shape[0] for r in want_rows])
         assert np.array_equal(sel, want)
@@ -733,6 +743,23 @@ def test_children_equal_the_enumeration(seed: int) -> None:
         assert np.array_equal(rows[j][invs[j]], np.column_stack([pose_of, np.round(q[:, col], 9)]))
     if seed:
         assert q.shape[0] > 0 and worst != 0  # some kept, some dropped
+    # a blocked pose that no parent reaches does not count; with no pair reachable the first
+    # failed transition (in pair order) is reported, not the deepest
+    two = np.zeros((2, 10))
+    two[0, PITCH] = 1.0  # step_pitch from every parent
+    two[1, 2] = 1.0  # step_height
+    calm = np.zeros((b, 10))
+    calm_prev = _Beam(calm, np.zeros(b, np.intp), np.zeros(b), np.zeros(b))
+    low = np.full((2, 4), lim.flipper_min)
+    q, _, _, worst, _ = planner._children(two, low, np.ones((2, 4), bool), calm_prev)
+    want = _children_by_enumeration(planner, two, low, np.ones((2, 4), bool), calm, np.zeros(b))
+    assert q.shape[0] == 0 and worst == want[3] == CHECKS.index("step_pitch") + 1
+    near = np.zeros((2, 10))
+    near[0, 2] = 1.0  # unreachable, and blocked
+    blocked_far = np.array([[True, False, False, False], [False] * 4])
+    q, _, _, worst, _ = planner._children(near, low, blocked_far, calm_prev)
+    want = _children_by_enumeration(planner, near, low, blocked_far, calm, np.zeros(b))
+    assert q.shape[0] > 0 and worst == want[3] == 0
     # every pose blocked; every pose beyond every parent's pitch bound
     far = poses.copy()
     far[:, PITCH] = 1.0
@@ -763,6 +790,8 @@ def test_parts_kernel_equals_part_eval(seed: int) -> None:
     n = sum(u * g for u, g in layout)
     gap = rng.normal(0.0, 0.004, n)
     gap[rng.random(n) < 0.05] = np.nan
+    gap[rng.random(n) < 0.05] = 0.0
+    gap[rng.random(n) < 0.05] = -0.0  # which zero a minimum keeps is not compared (== only)
     unknown = rng.random(n) < 0.1
     outside = rng.random(n) < 0.1
     touch_xy = rng.uniform(-1.0, 1.0, (n, 2, 2))
