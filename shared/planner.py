@@ -15,6 +15,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -387,7 +388,8 @@ class Planner:
             keep = pre == 0
             fails.append(pre[~keep])
             n = int(keep.sum())
-            parts.append(_Unrolled(np.full(n, side), np.tile(ph, (n, 1)), zz_a[keep], pp_a[keep]))
+            ph_n = np.broadcast_to(ph, (n, 2)).copy()
+            parts.append(_Unrolled(np.full(n, side), ph_n, zz_a[keep], pp_a[keep]))
         fail = np.concatenate(fails) if fails else np.zeros(0, np.int16)
         return _Unrolled.join(parts), fail
 
@@ -523,12 +525,12 @@ class Planner:
                 gam = vertical_first_contact(
                     self.grid,
                     np.concatenate([p[flat] for p in pivots]),
-                    np.tile(sgn * heading[flat], (2, 1)),
+                    _twice(sgn * heading[flat]),
                     length,
                     self.eps_u,
                 )
                 # front: alpha = gamma + theta ; rear: beta = gamma - theta
-                theta = np.tile(q[flat, PITCH], 2)
+                theta = _twice(q[flat, PITCH])
                 a = gam + sgn * theta
                 gmax = hi - sgn * theta
                 a = np.where(gam >= gmax, np.inf, a)
@@ -539,8 +541,8 @@ class Planner:
                 ang[:, nf] = tilted_first_contact(
                     self.grid,
                     np.concatenate([p[nf] for p in pivots]),
-                    np.tile(e1[nf], (2, 1)),
-                    np.tile(zb[nf], (2, 1)),
+                    _twice(e1[nf]),
+                    _twice(zb[nf]),
                     length,
                     np.full(k, lo),
                     np.full(k, hi),
@@ -576,7 +578,7 @@ class Planner:
             return q, np.full(good.size, -1, np.intp), good, worst, _flipper_keys(q, good)
         b = prev.q.shape[0]
         pi = np.repeat(np.arange(b), m)
-        mi = np.tile(np.arange(m), b)
+        mi = _tiled(np.arange(m), b)
         qa = prev.q[pi]
         qb = poses[mi].copy()
         qb[:, fl] = qa[:, fl]
@@ -607,7 +609,7 @@ class Planner:
         opt_ok &= np.abs(opt - prev_f[:, :, None]) <= rate + 1e-9
         ang, ok = _flipper_variants(opt, opt_ok)
         nvar = ang.shape[0] // pi.size
-        p_, m_ = np.tile(pi, nvar), np.tile(mi, nvar)
+        p_, m_ = _tiled(pi, nvar), _tiled(mi, nvar)
         # identical children (same pose and flippers from different parents): of those whose
         # parent reaches the flippers within the rate, keep the one whose parent has the
         # lowest accumulated cost
@@ -1040,7 +1042,7 @@ def _flipper_keys(children: FloatArray, pose_of: NDArray[np.intp]) -> _FlipperKe
     key = np.column_stack(
         [
             np.repeat(np.arange(4.0), c),
-            np.tile(pose_of, 4),
+            _tiled(pose_of, 4),
             np.round(children[:, list(FLIPPERS)].T.ravel(), 9),
         ]
     )
@@ -1205,6 +1207,17 @@ def _flipper_variants_loop(
     return np.concatenate(angs), np.concatenate(oks)
 
 
+def _twice(a: NDArray[Any]) -> NDArray[Any]:
+    """``np.tile(a, (2, 1))`` (or ``np.tile(a, 2)`` for 1-D ``a``): ``a`` stacked on itself
+    along its first axis, without np.tile's overhead on small arrays."""
+    return np.concatenate([a, a])
+
+
+def _tiled(a: NDArray[Any], n: int) -> NDArray[Any]:
+    """``np.tile(a, n)`` of a 1-D array: n copies one after another."""
+    return np.broadcast_to(a, (n, a.shape[0])).reshape(-1)
+
+
 def _tie_end(rank: NDArray[np.float64], stop: int) -> int:
     """``stop`` moved past every entry equal to the one before it (``rank`` rows in order),
     so that equals, such as mirror images, are never split between batches."""
@@ -1223,8 +1236,12 @@ def _buckets(cfg: PlannerConfig, q: FloatArray) -> FloatArray:
     sign = np.where(level, 0.0, np.sign(q[:, ROLL]))
     lr = q[:, ALPHA_L] + q[:, BETA_L] - q[:, ALPHA_R] - q[:, BETA_R]
     lr_sign = np.where(level & (np.abs(lr) > 1e-9), np.sign(lr), 0.0)
-    front = np.nan_to_num(0.5 * (q[:, ALPHA_L] + q[:, ALPHA_R]))
-    rear = np.nan_to_num(0.5 * (q[:, BETA_L] + q[:, BETA_R]))
+    front = 0.5 * (q[:, ALPHA_L] + q[:, ALPHA_R])
+    rear = 0.5 * (q[:, BETA_L] + q[:, BETA_R])
+    # NaN as 0 (np.nan_to_num, whose infinities become the largest floats, also infinite
+    # once divided by the bucket size below), several times faster on these small arrays
+    front = np.where(np.isnan(front), 0.0, front)
+    rear = np.where(np.isnan(rear), 0.0, rear)
     return np.column_stack(
         [
             np.floor(q[:, OZ] / cfg.bucket_height),

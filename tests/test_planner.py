@@ -841,3 +841,26 @@ def test_parts_kernel_equals_part_eval(seed: int) -> None:
     assert np.isnan(clear).any() and (fail == CHECKS.index("outside_map") + 1).any()
     assert (fail == CHECKS.index("unknown_cell") + 1).any()
     assert (fail == CHECKS.index("clearance") + 1).any() and (fail == 0).any()
+
+
+def test_buckets_and_tiles_equal_their_numpy_forms() -> None:
+    """The beam buckets count an unplaced (NaN) flipper as 0 as np.nan_to_num does, with
+    infinite flippers in infinite buckets either way; ``_twice`` and ``_tiled`` are
+    np.tile's."""
+    from shared.planner import _buckets, _tiled, _twice
+
+    cfg = PlannerConfig()
+    rng = np.random.default_rng(5)
+    q = rng.uniform(-2.0, 2.0, (300, 10))
+    q[:, 6:][rng.random((300, 4)) < 0.2] = np.nan
+    q[:4, 6], q[:4, 7], q[4:8, 8], q[8:12, 5] = np.inf, 0.1, -np.inf, 0.0
+    got = _buckets(cfg, q)
+    with np.errstate(over="ignore"):
+        front = np.floor(np.nan_to_num(0.5 * (q[:, 6] + q[:, 7])) / cfg.bucket_flipper)
+        rear = np.floor(np.nan_to_num(0.5 * (q[:, 8] + q[:, 9])) / cfg.bucket_flipper)
+    assert np.array_equal(got[:, 4], front) and np.array_equal(got[:, 5], rear)
+    assert np.isinf(got[:4, 4]).all() and (got[:, 4] == 0).any()
+    a, m = rng.normal(size=(5, 3)), rng.integers(0, 9, 7)
+    assert np.array_equal(_twice(a), np.tile(a, (2, 1)))
+    assert np.array_equal(_twice(m), np.tile(m, 2))
+    assert np.array_equal(_tiled(m, 4), np.tile(m, 4)) and _tiled(m, 4).dtype == m.dtype
