@@ -401,14 +401,46 @@ class Checker:
     def sweep_ok(self, qa: FloatArray, qb: FloatArray) -> NDArray[np.bool_]:
         """``sweep``'s ok (N,) alone, sooner: a sample fails when a part fails clearance,
         meets an unknown cell or leaves the map, so every segment of every sample must be
-        clear (``shared.contact.segments_clear``, which need not traverse most of them)."""
+        clear (``shared.contact.segments_clear``'s verdict, which need not traverse most of
+        them). One compiled loop (``shared.contact_kernels.sweep_verdicts_kernel``) that
+        stops checking a transition at its first segment that is not clear; samples of the
+        same base pose (transitions from one parent to one pose with other flippers, as many
+        samples each) have the same tracks and belly, to the bit: those are checked once,
+        the flippers of every sample. ``sweep_ok_segments`` is the reference."""
+        from shared.contact import BLOCK, _grid_args
+        from shared.contact_kernels import sweep_verdicts_kernel
+
         owner, qi = self._sweep_samples(qa, qb)
         if owner.size == 0:
             return np.ones(qa.shape[0], bool)
         a, b = self.body_segments(qi)
-        # samples of the same base pose (transitions from one parent to one pose with other
-        # flippers, as many samples each) have the same tracks and belly, to the bit: those
-        # are checked once, the flippers of every sample
+        per = a.shape[0] // qi.shape[0]
+        first, inv = unique_rows(qi[:, : ROLL + 1])
+        bad = np.zeros(qa.shape[0], bool)
+        sweep_verdicts_kernel(
+            *_grid_args(self.grid),
+            self.grid.blocks(BLOCK),
+            self.grid.levels(BLOCK),
+            BLOCK,
+            a,
+            b,
+            per,
+            per - len(FLIPPERS),
+            np.ascontiguousarray(owner, np.intp),
+            np.ascontiguousarray(first[inv], np.intp),
+            float(self.cfg.eps),
+            float(self.cfg.tol),
+            bad,
+        )
+        return ~bad
+
+    def sweep_ok_segments(self, qa: FloatArray, qb: FloatArray) -> NDArray[np.bool_]:
+        """``sweep_ok`` by ``segments_clear`` over every distinct base's and every sample's
+        flipper segments at once: the reference the tests compare with."""
+        owner, qi = self._sweep_samples(qa, qb)
+        if owner.size == 0:
+            return np.ones(qa.shape[0], bool)
+        a, b = self.body_segments(qi)
         s_n, per = qi.shape[0], a.shape[0] // qi.shape[0]
         n_base = per - len(FLIPPERS)
         first, inv = unique_rows(qi[:, : ROLL + 1])

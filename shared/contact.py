@@ -725,6 +725,12 @@ def warm_up() -> float:
     x, z, y = np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 0.0, 1.0]]), np.array([[0.0, 1.0, 0.0]])
     segment_gaps(g, p, p + x, 0.005)
     segments_clear(g, p, p + x, 0.005, 0.002)
+    from shared.contact_kernels import sweep_verdicts_kernel
+
+    sweep_verdicts_kernel(
+        *_grid_args(g), g.blocks(BLOCK), g.levels(BLOCK), BLOCK, p.copy(), p + x, 1, 1,
+        np.zeros(1, np.intp), np.zeros(1, np.intp), 0.005, 0.002, np.zeros(1, bool),
+    )  # fmt: skip
     tilted_first_contact(g, p, x, z, 0.02, np.array([-1.0]), np.array([1.0]))
     vertical_first_contact(g, p, np.array([1.0, 0.0]), 0.02, 0.01)
     roll_first_contact(g, p, x, y, 0.02, 0.02, np.array([1.0]), 0.01)

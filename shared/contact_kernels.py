@@ -433,6 +433,67 @@ def segment_gaps_kernel(
             touch_xy[i, 1, 1] = ay
 
 
+@njit(cache=True, inline="always")
+def _segment_clear(
+    d: np.ndarray,
+    h: float,
+    ox: float,
+    oy: float,
+    bmax: np.ndarray,
+    level: np.ndarray,
+    bs: int,
+    prune: bool,
+    ax: float,
+    ay: float,
+    az: float,
+    bx: float,
+    by: float,
+    bz: float,
+    eps: float,
+    tol: float,
+) -> bool:
+    """One segment's verdict of ``segments_clear_kernel`` (see there)."""
+    rows, cols = d.shape
+    brows, bcols = bmax.shape
+    sure = False
+    if prune:
+        length = np.hypot(bx - ax, by - ay)
+        # the whole segment as one piece first, then pieces of one block's length
+        for pieces in (1, max(1, int(np.ceil(length / (bs * h))))):
+            sure = True
+            for j in range(pieces):
+                t0 = j / pieces
+                t1 = (j + 1) / pieces
+                x0, x1 = ax + t0 * (bx - ax), ax + t1 * (bx - ax)
+                y0, y1 = ay + t0 * (by - ay), ay + t1 * (by - ay)
+                z_lo = min(az + t0 * (bz - az), az + t1 * (bz - az))
+                c_lo = int(np.floor((min(x0, x1) - ox) / h)) - 1
+                c_hi = int(np.ceil((max(x0, x1) - ox) / h)) + 1
+                r_lo = int(np.floor((min(y0, y1) - oy) / h)) - 1
+                r_hi = int(np.ceil((max(y0, y1) - oy) / h)) + 1
+                if c_lo < 0 or r_lo < 0 or c_hi >= cols or r_hi >= rows:
+                    sure = False
+                    break
+                top = -np.inf
+                for br in range(r_lo // bs, min(r_hi // bs, brows - 1) + 1):
+                    for bc in range(c_lo // bs, min(c_hi // bs, bcols - 1) + 1):
+                        top = max(top, bmax[br, bc])
+                if not z_lo - top >= -tol + 1e-9:
+                    sure = False
+                    break
+            if sure or pieces == 1 and length <= bs * h:
+                break
+    if sure:
+        return True
+    if prune and _level_candidate(ax, ay, az, bx, by, bz):
+        dv = _level_under(level, bs, ax, ay, bx, by, ox, oy, h)
+        if not math.isnan(dv):
+            gap, _, _, _, _ = _level_segment_gap(ax, ay, az, bx, by, bz, dv, eps)
+            return not gap < -tol
+    gap, unk, out, _, _, _, _ = _segment_gap(d, h, ox, oy, ax, ay, az, bx, by, bz, eps)
+    return not (gap < -tol or unk or out)
+
+
 @njit(cache=True, nogil=True)
 def segments_clear_kernel(
     d: np.ndarray,
@@ -461,51 +522,65 @@ def segments_clear_kernel(
     ``_level_segment_gap``), so ``ok`` is the same either way; it is the walk's too, but
     where the closed form's gap is within an ulp of -tol. ``prune`` False walks every
     segment (the tests' reference)."""
-    rows, cols = d.shape
-    brows, bcols = bmax.shape
-    n = a.shape[0]
-    for i in range(n):
-        ax, ay, az = a[i, 0], a[i, 1], a[i, 2]
-        bx, by, bz = b[i, 0], b[i, 1], b[i, 2]
-        sure = False
-        if prune:
-            length = np.hypot(bx - ax, by - ay)
-            # the whole segment as one piece first, then pieces of one block's length
-            for pieces in (1, max(1, int(np.ceil(length / (bs * h))))):
-                sure = True
-                for j in range(pieces):
-                    t0 = j / pieces
-                    t1 = (j + 1) / pieces
-                    x0, x1 = ax + t0 * (bx - ax), ax + t1 * (bx - ax)
-                    y0, y1 = ay + t0 * (by - ay), ay + t1 * (by - ay)
-                    z_lo = min(az + t0 * (bz - az), az + t1 * (bz - az))
-                    c_lo = int(np.floor((min(x0, x1) - ox) / h)) - 1
-                    c_hi = int(np.ceil((max(x0, x1) - ox) / h)) + 1
-                    r_lo = int(np.floor((min(y0, y1) - oy) / h)) - 1
-                    r_hi = int(np.ceil((max(y0, y1) - oy) / h)) + 1
-                    if c_lo < 0 or r_lo < 0 or c_hi >= cols or r_hi >= rows:
-                        sure = False
-                        break
-                    top = -np.inf
-                    for br in range(r_lo // bs, min(r_hi // bs, brows - 1) + 1):
-                        for bc in range(c_lo // bs, min(c_hi // bs, bcols - 1) + 1):
-                            top = max(top, bmax[br, bc])
-                    if not z_lo - top >= -tol + 1e-9:
-                        sure = False
-                        break
-                if sure or pieces == 1 and length <= bs * h:
-                    break
-        if sure:
-            ok[i] = True
+    for i in range(a.shape[0]):
+        ok[i] = _segment_clear(
+            d, h, ox, oy, bmax, level, bs, prune,
+            a[i, 0], a[i, 1], a[i, 2], b[i, 0], b[i, 1], b[i, 2], eps, tol,
+        )  # fmt: skip
+
+
+@njit(cache=True, nogil=True)
+def sweep_verdicts_kernel(
+    d: np.ndarray,
+    h: float,
+    ox: float,
+    oy: float,
+    bmax: np.ndarray,
+    level: np.ndarray,
+    bs: int,
+    a: np.ndarray,
+    b: np.ndarray,
+    per: int,
+    n_base: int,
+    owner: np.ndarray,
+    base_of: np.ndarray,
+    eps: float,
+    tol: float,
+    bad: np.ndarray,
+) -> None:
+    """``shared.checks.Checker.sweep_ok``'s verdicts: samples s = 0..S-1 of transitions
+    ``owner[s]``, their segments a -> b (S * per, 3; the base's n_base first, then the
+    flippers'), ``base_of[s]`` the sample whose base is the same to the bit (its first
+    occurrence). A transition is bad (bad[t] set; bad must start False) when a segment of a
+    sample is not clear (``segments_clear_kernel``'s verdict); each distinct base is checked
+    once, and a transition known bad is not checked further."""
+    n = owner.shape[0]
+    base_state = np.zeros(n, np.int8)  # 0 unknown, 1 clear, 2 not clear
+    for s in range(n):
+        t = owner[s]
+        if bad[t]:
             continue
-        if prune and _level_candidate(ax, ay, az, bx, by, bz):
-            dv = _level_under(level, bs, ax, ay, bx, by, ox, oy, h)
-            if not math.isnan(dv):
-                gap, _, _, _, _ = _level_segment_gap(ax, ay, az, bx, by, bz, dv, eps)
-                ok[i] = not gap < -tol
-                continue
-        gap, unk, out, _, _, _, _ = _segment_gap(d, h, ox, oy, ax, ay, az, bx, by, bz, eps)
-        ok[i] = not (gap < -tol or unk or out)
+        r = base_of[s]
+        if base_state[r] == 0:
+            clear = True
+            for k in range(r * per, r * per + n_base):
+                if not _segment_clear(
+                    d, h, ox, oy, bmax, level, bs, True,
+                    a[k, 0], a[k, 1], a[k, 2], b[k, 0], b[k, 1], b[k, 2], eps, tol,
+                ):  # fmt: skip
+                    clear = False
+                    break
+            base_state[r] = 1 if clear else 2
+        if base_state[r] == 2:
+            bad[t] = True
+            continue
+        for k in range(s * per + n_base, s * per + per):
+            if not _segment_clear(
+                d, h, ox, oy, bmax, level, bs, True,
+                a[k, 0], a[k, 1], a[k, 2], b[k, 0], b[k, 1], b[k, 2], eps, tol,
+            ):  # fmt: skip
+                bad[t] = True
+                break
 
 
 _WRAP_TURNS = 4.0 * np.pi  # |angle| up to which ``_tilted_cell`` wraps by whole turns

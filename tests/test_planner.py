@@ -412,6 +412,9 @@ def test_sweep_ok_equals_sweep() -> None:
     qb[200:, 6:] = rest[6:] + rng.uniform(-0.6, 0.3, (n - 200, 4))  # some into the floor
     ok, _ = planner.checker.sweep(qa, qb)
     assert np.array_equal(planner.checker.sweep_ok(qa, qb), ok)
+    assert np.array_equal(planner.checker.sweep_ok_segments(qa, qb), ok)
+    order = rng.permutation(n)  # bad transitions' samples before and after the others'
+    assert np.array_equal(planner.checker.sweep_ok(qa[order], qb[order]), ok[order])
     assert ok.any() and not ok.all()
     assert ok[200:].any() and not ok[200:].all()  # the shared base passes, some flippers not
 
@@ -437,6 +440,7 @@ def test_sweep_ok_checks_each_base_pose_once_and_every_flipper() -> None:
     qb[n - 5 :, 6:] = -0.5  # flippers lowered into the floor
     ok, _ = checker.sweep(qa, qb)
     assert np.array_equal(checker.sweep_ok(qa, qb), ok)
+    assert np.array_equal(checker.sweep_ok_segments(qa, qb), ok)
     assert not ok[: n // 2].any() and ok[n // 2 : n - 5].all() and not ok[n - 5 :].any()
 
 
