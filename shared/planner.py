@@ -388,7 +388,8 @@ class Planner:
             keep = pre == 0
             fails.append(pre[~keep])
             n = int(keep.sum())
-            ph_n = np.broadcast_to(ph, (n, 2)).copy()
+            ph_n = np.empty((n, 2))
+            ph_n[:] = ph
             parts.append(_Unrolled(np.full(n, side), ph_n, zz_a[keep], pp_a[keep]))
         fail = np.concatenate(fails) if fails else np.zeros(0, np.int16)
         return _Unrolled.join(parts), fail
@@ -1215,7 +1216,7 @@ def _twice(a: NDArray[Any]) -> NDArray[Any]:
 
 def _tiled(a: NDArray[Any], n: int) -> NDArray[Any]:
     """``np.tile(a, n)`` of a 1-D array: n copies one after another."""
-    return np.broadcast_to(a, (n, a.shape[0])).reshape(-1)
+    return np.repeat(a[None, :], n, axis=0).reshape(-1)
 
 
 def _tie_end(rank: NDArray[np.float64], stop: int) -> int:
