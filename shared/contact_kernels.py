@@ -86,6 +86,40 @@ def _col_range(
     return max(lo, c0 - w), min(hi, c0 + w)
 
 
+_WALK_SPARE = 4096  # cells past the grid a walked segment may reach
+
+
+@njit(cache=True, inline="always")
+def _unwalkable(
+    rows: int,
+    cols: int,
+    h: float,
+    ox: float,
+    oy: float,
+    ax: float,
+    ay: float,
+    az: float,
+    bx: float,
+    by: float,
+    bz: float,
+) -> bool:
+    """Whether segment a -> b cannot be walked cell by cell: an end not finite, or farther
+    outside the grid than the grid's size plus _WALK_SPARE cells (its walk would take about
+    length / h steps, or never end). Such a segment leaves the map; nothing is measured
+    along it."""
+    if not (
+        math.isfinite(ax) and math.isfinite(ay) and math.isfinite(az)
+        and math.isfinite(bx) and math.isfinite(by) and math.isfinite(bz)
+    ):  # fmt: skip
+        return True
+    reach = (max(rows, cols) + _WALK_SPARE) * h
+    x_lo, x_hi = ox - reach, ox + (cols - 1) * h + reach
+    y_lo, y_hi = oy - reach, oy + (rows - 1) * h + reach
+    return not (
+        x_lo <= ax <= x_hi and x_lo <= bx <= x_hi and y_lo <= ay <= y_hi and y_lo <= by <= y_hi
+    )
+
+
 @njit(cache=True, inline="always")
 def _segment_gap(
     d: np.ndarray,
@@ -402,9 +436,20 @@ def segment_gaps_kernel(
     its walk (``_level_segment_gap``: the same to rounding), the others cell by cell;
     ``shortcut`` False walks every segment (the tests' reference)."""
     n = a.shape[0]
+    rows, cols = d.shape
     for i in range(n):
         ax, ay, az = a[i, 0], a[i, 1], a[i, 2]
         bx, by, bz = b[i, 0], b[i, 1], b[i, 2]
+        if _unwalkable(rows, cols, h, ox, oy, ax, ay, az, bx, by, bz):
+            min_gap[i] = np.nan  # not measured: it leaves the map
+            unknown[i] = False
+            outside[i] = True
+            touch[i] = False
+            touch_xy[i, 0, 0] = ax
+            touch_xy[i, 0, 1] = ay
+            touch_xy[i, 1, 0] = ax
+            touch_xy[i, 1, 1] = ay
+            continue
         dv = np.nan
         if shortcut and _level_candidate(ax, ay, az, bx, by, bz):
             dv = _level_under(level, bs, ax, ay, bx, by, ox, oy, h)
@@ -454,6 +499,8 @@ def _segment_clear(
 ) -> bool:
     """One segment's verdict of ``segments_clear_kernel`` (see there)."""
     rows, cols = d.shape
+    if _unwalkable(rows, cols, h, ox, oy, ax, ay, az, bx, by, bz):
+        return False  # it leaves the map (or is not a segment)
     brows, bcols = bmax.shape
     sure = False
     if prune:

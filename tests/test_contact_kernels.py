@@ -718,3 +718,40 @@ def test_tilted_first_contact_refuses_ranges_of_half_a_turn_or_more() -> None:
     got = tilted_first_contact(g, p, e1, e2, 0.135, np.array([-1.5]), np.array([1.5]))
     ref = tilted_first_contact_numpy(g, p, e1, e2, 0.135, np.array([-1.5]), np.array([1.5]))
     _same(ref, got, 1e-9)
+
+
+def test_segments_with_ends_far_off_the_map_or_not_finite_end_and_leave_it() -> None:
+    """Segments with an end not finite (NaN or infinite x, y or z), or far outside the map
+    (1e30 m, 1e20 m, 3e9 m: their cell walks would take ~length / h steps or never end),
+    end: ``segment_gaps`` says they leave the map (outside, nothing measured: min_gap NaN,
+    no touching point) and ``segments_clear`` that they are not clear; a segment a few
+    metres off the map is still walked, as the reference walks it. In a child process, so
+    that a hang fails the test instead of stopping the suite."""
+    code = (
+        "import numpy as np\n"
+        "from shared.contact import Grid, segment_gaps, segment_gaps_numpy, segments_clear\n"
+        "g = Grid(np.zeros((200, 500)), 0.005, (-0.5, -0.5))\n"
+        "o = [0.2, 0.0, 0.3]\n"
+        "far = [[1e30, 0, 0], [-1e30, 0, 0], [0.2, 1e20, 0.1], [3e9, 3e9, 0.1], [np.inf, 0, 0],\n"
+        "       [np.nan, 0, 0], [0.2, 0, np.nan], [0.2, 0, np.inf], [0.2, 0, -np.inf]]\n"
+        "a = np.array([o] * len(far) + far)\n"
+        "b = np.array(far + far)\n"
+        "sg = segment_gaps(g, a, b, 0.005)\n"
+        "assert sg.outside.all() and np.isnan(sg.min_gap).all() and not sg.touch.any(), sg\n"
+        "assert not segments_clear(g, a, b, 0.005, 0.002).any()\n"
+        "near_a, near_b = np.array([o]), np.array([[4.0, 0.0, 0.3]])\n"
+        "got = segment_gaps(g, near_a, near_b, 0.005)\n"
+        "ref = segment_gaps_numpy(g, near_a, near_b, 0.005)\n"
+        "assert got.outside[0] and ref.outside[0]\n"
+        "assert abs(got.min_gap[0] - ref.min_gap[0]) < 1e-12\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+        cwd=Path(__file__).resolve().parents[1],
+    )
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stdout + out.stderr
