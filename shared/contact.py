@@ -187,6 +187,7 @@ def vertical_first_contact(
         return np.zeros(0)
     d = _owned(np.asarray(direction, np.float64).reshape(-1, 2), (n, 2))
     lengths = _owned(np.asarray(length, np.float64).reshape(-1), (n,))
+    _check_finite("vertical_first_contact", p, d, lengths)
     n_lines = int(np.ceil(float(lengths.max()) / grid.resolution)) + 2
     kind = np.empty((n, VERTICAL_SLOTS), np.int8)
     ys = np.empty((n, VERTICAL_SLOTS))
@@ -353,6 +354,17 @@ def _points(x: FloatArray) -> FloatArray:
     return np.array(np.asarray(x, np.float64).reshape(-1, 3), order="C", copy=True)
 
 
+_FARTHEST = 1.0e6  # m: pivots and axes beyond this (or not finite) are not geometry
+
+
+def _check_finite(what: str, *arrays: FloatArray) -> None:
+    """ValueError unless every value is finite and within _FARTHEST: the contact kernels
+    index cells from them (a NaN or a huge coordinate gave a crash or garbage)."""
+    for a in arrays:
+        if a.size and not (np.abs(a) <= _FARTHEST).all():
+            raise ValueError(f"{what}: pivots and directions must be finite and within 1e6 m")
+
+
 def segment_gaps_numpy(grid: Grid, a: FloatArray, b: FloatArray, eps: float) -> SegmentGaps:
     """Minimum of z - D over whole segments a -> b (N, 3), exactly: within each crossed cell z
     is linear, so its minimum is at an end of the cell's interval. A segment point with
@@ -456,6 +468,7 @@ def roll_first_contact(
     u = _owned(np.asarray(axis, np.float64).reshape(-1, 3), (n, 3))
     v = _owned(np.asarray(side, np.float64).reshape(-1, 3), (n, 3))
     up = _owned(np.asarray(upper, np.float64).reshape(-1), (n,))
+    _check_finite("roll_first_contact", p, u, v)
     out = np.empty(n)
     roll_first_contact_kernel(
         *_grid_args(grid),
@@ -589,6 +602,7 @@ def tilted_first_contact(
     p = _points(pivots)
     n = p.shape[0]
     lo, hi = _owned(lower, (n,)), _owned(upper, (n,))
+    _check_finite("tilted_first_contact", p, np.asarray(e1, np.float64), np.asarray(e2, np.float64))
     span = hi - lo
     if n and not ((span >= 0.0) & (span < np.pi)).all():  # NaN and infinite ones included
         raise ValueError("tilted_first_contact: every range needs 0 <= upper - lower < pi (finite)")

@@ -755,3 +755,28 @@ def test_segments_with_ends_far_off_the_map_or_not_finite_end_and_leave_it() -> 
         cwd=Path(__file__).resolve().parents[1],
     )
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stdout + out.stderr
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf, 1e30])
+def test_contact_functions_refuse_pivots_not_finite_or_absurdly_far(bad: float) -> None:
+    """A pivot or direction with a NaN, infinite or absurdly large (1e30 m) coordinate is
+    a ValueError for the three first-contact functions (the roll kernel crashed the process
+    on a NaN pivot; the vertical one answered 1.53 rad)."""
+    g = Grid(np.zeros((40, 40)), 0.005, (0.0, 0.0))
+    good = np.array([[0.1, 0.1, 0.05]])
+    x, y, z = np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]), np.array([[0.0, 0.0, 1.0]])
+    for k in range(3):
+        p = good.copy()
+        p[0, k] = bad
+        with pytest.raises(ValueError, match="finite"):
+            vertical_first_contact(g, p, np.array([1.0, 0.0]), 0.135, 0.005)
+        with pytest.raises(ValueError, match="finite"):
+            roll_first_contact(g, p, x, y, 0.145, 0.12, np.array([0.78]), 0.01)
+        with pytest.raises(ValueError, match="finite"):
+            tilted_first_contact(g, p, x, z, 0.135, np.array([-1.5]), np.array([0.97]))
+    tilted = x.copy()
+    tilted[0, 1] = bad
+    with pytest.raises(ValueError, match="finite"):
+        tilted_first_contact(g, good, tilted, z, 0.135, np.array([-1.5]), np.array([0.97]))
+    with pytest.raises(ValueError, match="finite"):
+        roll_first_contact(g, good, tilted, y, 0.145, 0.12, np.array([0.78]), 0.01)
