@@ -664,6 +664,20 @@ def test_below_angle_is_certain(seed: int) -> None:
     assert not _below_angle(-1.0, 1.0, math.nan)  # no angle yet: never skipped
 
 
+def _run_ok_in_child(code: str) -> None:
+    """Run ``code`` in a child Python (from the project's root), which must print "ok" and
+    end within 300 s: a kernel that hangs or crashes fails the test, not the suite."""
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+        cwd=Path(__file__).resolve().parents[1],
+    )
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stdout + out.stderr
+
+
 def test_tilted_kernel_ends_on_huge_and_infinite_ranges() -> None:
     """Angle ranges far from the flippers' (centred at 200 rad or at 1e17, or unbounded)
     end, and the finite ones agree with the reference: the whole-turn wrap of
@@ -695,15 +709,7 @@ def test_tilted_kernel_ends_on_huge_and_infinite_ranges() -> None:
         " lo, hi, out)\n"
         "print('ok')\n"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-        cwd=Path(__file__).resolve().parents[1],
-    )
-    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stdout + out.stderr
+    _run_ok_in_child(code)
 
 
 def test_tilted_first_contact_refuses_ranges_of_half_a_turn_or_more() -> None:
@@ -746,15 +752,7 @@ def test_segments_with_ends_far_off_the_map_or_not_finite_end_and_leave_it() -> 
         "assert abs(got.min_gap[0] - ref.min_gap[0]) < 1e-12\n"
         "print('ok')\n"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-        cwd=Path(__file__).resolve().parents[1],
-    )
-    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stdout + out.stderr
+    _run_ok_in_child(code)
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf, 1e30])
