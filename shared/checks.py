@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from shared.contact import Grid, SegmentGaps, segment_gaps, segments_clear
+from shared.contact import Grid, SegmentGaps, segment_gaps, segments_clear, sweep_verdicts
 from shared.kinematics import (
     FLIPPERS,
     OX,
@@ -105,7 +105,6 @@ class Checker:
         self.belly_b = np.linspace(0.0, 1.0, n_lines)[1:-1]  # across, left -> right
         ang = np.linspace(0.0, 2 * np.pi, cfg.stability_directions, endpoint=False)
         self.dirs = np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (K, 2)
-        self._dirs_c = np.ascontiguousarray(self.dirs)
         self._codes = np.array(
             [CODE["clearance"], CODE["unknown_cell"], CODE["outside_map"]], np.int16
         )
@@ -151,7 +150,7 @@ class Checker:
             np.full(len(segments), support),
             float(self.cfg.tol),
             self._codes,
-            self._dirs_c,
+            self.dirs,
             clear,
             fail,
             touching,
@@ -398,41 +397,33 @@ class Checker:
         b = np.concatenate(ends, axis=1).reshape(-1, 3)
         return a, b
 
+    def _sample_segments(
+        self, qi: FloatArray
+    ) -> tuple[FloatArray, FloatArray, int, NDArray[np.intp], NDArray[np.intp]]:
+        """Sweep samples qi (S, NQ), S > 0, as segments: a, b (S * per, 3;
+        ``body_segments``), ``per``, and each distinct base pose's first sample with each
+        sample's distinct base (``unique_rows`` of the samples' pose: the same pose has the
+        same tracks and belly, to the bit)."""
+        a, b = self.body_segments(qi)
+        first, inv = unique_rows(qi[:, : ROLL + 1])
+        return a, b, a.shape[0] // qi.shape[0], first, inv
+
     def sweep_ok(self, qa: FloatArray, qb: FloatArray) -> NDArray[np.bool_]:
         """``sweep``'s ok (N,) alone, sooner: a sample fails when a part fails clearance,
         meets an unknown cell or leaves the map, so every segment of every sample must be
         clear (``shared.contact.segments_clear``'s verdict, which need not traverse most of
-        them). One compiled loop (``shared.contact_kernels.sweep_verdicts_kernel``) that
-        stops checking a transition at its first segment that is not clear; samples of the
-        same base pose (transitions from one parent to one pose with other flippers, as many
-        samples each) have the same tracks and belly, to the bit: those are checked once,
-        the flippers of every sample. ``sweep_ok_segments`` is the reference."""
-        from shared.contact import BLOCK, _grid_args
-        from shared.contact_kernels import sweep_verdicts_kernel
-
+        them). ``shared.contact.sweep_verdicts`` checks the tracks and belly of each distinct
+        base pose once (transitions from one parent to one pose with other flippers share
+        them), the flippers of every sample, and stops at a transition's first blocked
+        segment. ``sweep_ok_segments`` is the reference."""
         owner, qi = self._sweep_samples(qa, qb)
         if owner.size == 0:
             return np.ones(qa.shape[0], bool)
-        a, b = self.body_segments(qi)
-        per = a.shape[0] // qi.shape[0]
-        first, inv = unique_rows(qi[:, : ROLL + 1])
-        bad = np.zeros(qa.shape[0], bool)
-        sweep_verdicts_kernel(
-            *_grid_args(self.grid),
-            self.grid.blocks(BLOCK),
-            self.grid.levels(BLOCK),
-            BLOCK,
-            a,
-            b,
-            per,
-            per - len(FLIPPERS),
-            np.ascontiguousarray(owner, np.intp),
-            np.ascontiguousarray(first[inv], np.intp),
-            float(self.cfg.eps),
-            float(self.cfg.tol),
-            bad,
+        a, b, per, first, inv = self._sample_segments(qi)
+        n_base = per - len(FLIPPERS)
+        return sweep_verdicts(
+            self.grid, a, b, per, n_base, owner, first[inv], qa.shape[0], self.cfg.eps, self.cfg.tol
         )
-        return ~bad
 
     def sweep_ok_segments(self, qa: FloatArray, qb: FloatArray) -> NDArray[np.bool_]:
         """``sweep_ok`` by ``segments_clear`` over every distinct base's and every sample's
@@ -440,10 +431,8 @@ class Checker:
         owner, qi = self._sweep_samples(qa, qb)
         if owner.size == 0:
             return np.ones(qa.shape[0], bool)
-        a, b = self.body_segments(qi)
-        s_n, per = qi.shape[0], a.shape[0] // qi.shape[0]
-        n_base = per - len(FLIPPERS)
-        first, inv = unique_rows(qi[:, : ROLL + 1])
+        a, b, per, first, inv = self._sample_segments(qi)
+        s_n, n_base = owner.size, per - len(FLIPPERS)
         base_rows = (first[:, None] * per + np.arange(n_base)[None, :]).ravel()
         flip_rows = (np.arange(s_n)[:, None] * per + np.arange(n_base, per)[None, :]).ravel()
         rows = np.concatenate([base_rows, flip_rows])

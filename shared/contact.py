@@ -329,6 +329,46 @@ def segments_clear(
     return ok
 
 
+def sweep_verdicts(
+    grid: Grid,
+    a: FloatArray,
+    b: FloatArray,
+    per: int,
+    n_base: int,
+    owner: NDArray[np.intp],
+    base_of: NDArray[np.intp],
+    n: int,
+    eps: float,
+    tol: float,
+    block: int = BLOCK,
+) -> NDArray[np.bool_]:
+    """Which of n transitions sweep clean (n,): their samples s (``owner[s]`` their
+    transition) each have ``per`` segments a -> b (S * per, 3), the base's ``n_base`` first,
+    ``base_of[s]`` the sample with the same base (to the bit); a transition is clean when
+    every segment of its samples is clear (``segments_clear``'s verdict). A compiled loop
+    (``shared.contact_kernels.sweep_verdicts_kernel``) that checks each distinct base once
+    and stops at a transition's first segment that is not clear."""
+    from shared.contact_kernels import sweep_verdicts_kernel
+
+    bad = np.zeros(n, bool)
+    sweep_verdicts_kernel(
+        *_grid_args(grid),
+        grid.blocks(block),
+        grid.levels(block),
+        int(block),
+        np.ascontiguousarray(a, np.float64),  # no copy: they may be long, and are only read
+        np.ascontiguousarray(b, np.float64),
+        int(per),
+        int(n_base),
+        np.ascontiguousarray(owner, np.intp),
+        np.ascontiguousarray(base_of, np.intp),
+        float(eps),
+        float(tol),
+        bad,
+    )
+    return ~bad
+
+
 def _grid_args(grid: Grid) -> tuple[FloatArray, float, float, float]:
     """The kernels' first four arguments: the heights as a read-only C-contiguous float64
     view (a copy only when not already so: always the same array type, so each kernel is
@@ -602,7 +642,8 @@ def tilted_first_contact(
     p = _points(pivots)
     n = p.shape[0]
     lo, hi = _owned(lower, (n,)), _owned(upper, (n,))
-    _check_finite("tilted_first_contact", p, np.asarray(e1, np.float64), np.asarray(e2, np.float64))
+    u1, u2 = _owned(e1, (n, 3)), _owned(e2, (n, 3))
+    _check_finite("tilted_first_contact", p, u1, u2)
     span = hi - lo
     if n and not ((span >= 0.0) & (span < np.pi)).all():  # NaN and infinite ones included
         raise ValueError("tilted_first_contact: every range needs 0 <= upper - lower < pi (finite)")
@@ -613,8 +654,8 @@ def tilted_first_contact(
         int(block),
         True,
         p,
-        _owned(e1, (n, 3)),
-        _owned(e2, (n, 3)),
+        u1,
+        u2,
         float(length),
         lo,
         hi,
@@ -739,12 +780,7 @@ def warm_up() -> float:
     x, z, y = np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 0.0, 1.0]]), np.array([[0.0, 1.0, 0.0]])
     segment_gaps(g, p, p + x, 0.005)
     segments_clear(g, p, p + x, 0.005, 0.002)
-    from shared.contact_kernels import sweep_verdicts_kernel
-
-    sweep_verdicts_kernel(
-        *_grid_args(g), g.blocks(BLOCK), g.levels(BLOCK), BLOCK, p.copy(), p + x, 1, 1,
-        np.zeros(1, np.intp), np.zeros(1, np.intp), 0.005, 0.002, np.zeros(1, bool),
-    )  # fmt: skip
+    sweep_verdicts(g, p, p + x, 1, 1, np.zeros(1, np.intp), np.zeros(1, np.intp), 1, 0.005, 0.002)
     tilted_first_contact(g, p, x, z, 0.02, np.array([-1.0]), np.array([1.0]))
     vertical_first_contact(g, p, np.array([1.0, 0.0]), 0.02, 0.01)
     roll_first_contact(g, p, x, y, 0.02, 0.02, np.array([1.0]), 0.01)

@@ -440,20 +440,13 @@ def segment_gaps_kernel(
     for i in range(n):
         ax, ay, az = a[i, 0], a[i, 1], a[i, 2]
         bx, by, bz = b[i, 0], b[i, 1], b[i, 2]
-        if _unwalkable(rows, cols, h, ox, oy, ax, ay, az, bx, by, bz):
-            min_gap[i] = np.nan  # not measured: it leaves the map
-            unknown[i] = False
-            outside[i] = True
-            touch[i] = False
-            touch_xy[i, 0, 0] = ax
-            touch_xy[i, 0, 1] = ay
-            touch_xy[i, 1, 0] = ax
-            touch_xy[i, 1, 1] = ay
-            continue
         dv = np.nan
         if shortcut and _level_candidate(ax, ay, az, bx, by, bz):
             dv = _level_under(level, bs, ax, ay, bx, by, ox, oy, h)
-        if math.isnan(dv):
+        if _unwalkable(rows, cols, h, ox, oy, ax, ay, az, bx, by, bz):
+            # it leaves the map; nothing is measured along it
+            gap, unk, out, t_first, t_last, dx, dy = np.nan, False, True, np.inf, -np.inf, 1.0, 0.0
+        elif math.isnan(dv):
             gap, unk, out, t_first, t_last, dx, dy = _segment_gap(
                 d, h, ox, oy, ax, ay, az, bx, by, bz, eps
             )
@@ -576,6 +569,33 @@ def segments_clear_kernel(
         )  # fmt: skip
 
 
+@njit(cache=True, inline="always")
+def _rows_clear(
+    d: np.ndarray,
+    h: float,
+    ox: float,
+    oy: float,
+    bmax: np.ndarray,
+    level: np.ndarray,
+    bs: int,
+    a: np.ndarray,
+    b: np.ndarray,
+    lo: int,
+    hi: int,
+    eps: float,
+    tol: float,
+) -> bool:
+    """Whether segments lo..hi-1 of a -> b are all clear (``_segment_clear``), stopping at
+    the first that is not."""
+    for k in range(lo, hi):
+        if not _segment_clear(
+            d, h, ox, oy, bmax, level, bs, True,
+            a[k, 0], a[k, 1], a[k, 2], b[k, 0], b[k, 1], b[k, 2], eps, tol,
+        ):  # fmt: skip
+            return False
+    return True
+
+
 @njit(cache=True, nogil=True)
 def sweep_verdicts_kernel(
     d: np.ndarray,
@@ -595,39 +615,27 @@ def sweep_verdicts_kernel(
     tol: float,
     bad: np.ndarray,
 ) -> None:
-    """``shared.checks.Checker.sweep_ok``'s verdicts: samples s = 0..S-1 of transitions
-    ``owner[s]``, their segments a -> b (S * per, 3; the base's n_base first, then the
-    flippers'), ``base_of[s]`` the sample whose base is the same to the bit (its first
-    occurrence). A transition is bad (bad[t] set; bad must start False) when a segment of a
-    sample is not clear (``segments_clear_kernel``'s verdict); each distinct base is checked
-    once, and a transition known bad is not checked further."""
-    n = owner.shape[0]
-    base_state = np.zeros(n, np.int8)  # 0 unknown, 1 clear, 2 not clear
-    for s in range(n):
+    """``shared.contact.sweep_verdicts``: samples s = 0..S-1 of transitions ``owner[s]``,
+    their segments a -> b (S * per, 3; the base's n_base first, then the flippers'),
+    ``base_of[s]`` the sample whose base is the same to the bit (its first occurrence). A
+    transition is bad (bad[t] set; bad must start False) when a segment of a sample is not
+    clear (``segments_clear_kernel``'s verdict); each distinct base is checked once, and a
+    transition known bad is not checked further."""
+    base_state = np.zeros(owner.shape[0], np.int8)  # 0 unknown, 1 clear, 2 not clear
+    for s in range(owner.shape[0]):
         t = owner[s]
         if bad[t]:
             continue
         r = base_of[s]
         if base_state[r] == 0:
-            clear = True
-            for k in range(r * per, r * per + n_base):
-                if not _segment_clear(
-                    d, h, ox, oy, bmax, level, bs, True,
-                    a[k, 0], a[k, 1], a[k, 2], b[k, 0], b[k, 1], b[k, 2], eps, tol,
-                ):  # fmt: skip
-                    clear = False
-                    break
+            clear = _rows_clear(
+                d, h, ox, oy, bmax, level, bs, a, b, r * per, r * per + n_base, eps, tol
+            )
             base_state[r] = 1 if clear else 2
-        if base_state[r] == 2:
+        if base_state[r] == 2 or not _rows_clear(
+            d, h, ox, oy, bmax, level, bs, a, b, s * per + n_base, (s + 1) * per, eps, tol
+        ):
             bad[t] = True
-            continue
-        for k in range(s * per + n_base, s * per + per):
-            if not _segment_clear(
-                d, h, ox, oy, bmax, level, bs, True,
-                a[k, 0], a[k, 1], a[k, 2], b[k, 0], b[k, 1], b[k, 2], eps, tol,
-            ):  # fmt: skip
-                bad[t] = True
-                break
 
 
 _WRAP_TURNS = 4.0 * np.pi  # |angle| up to which ``_tilted_cell`` wraps by whole turns

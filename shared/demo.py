@@ -32,6 +32,7 @@ from shared.cli import add_start_goal_options
 from shared.host_stalls import HostStallWatch, Stall, stalls_overlapping
 from shared.keys import Keys
 from shared.messages import (
+    BUS_SILENT,
     ErrorReply,
     ExecuteRequest,
     PlanRequest,
@@ -44,8 +45,7 @@ log = logging.getLogger("flipper.demo")
 DEFAULT_SCENARIO = "step:angle=20"
 DEFAULT_OUT = Path("out/demo")
 TIMEOUT_STOPS = ("pose_stale", "servo_stale")  # stop reasons a host freeze can cause
-_BUS = "servo_error: bus: "  # ... and the Dynamixel bus on which no servo answered in time
-_BUS_SILENT = ": no servo answers"
+_BUS = "servo_error: bus: "  # ... and a servo bus on which no servo answered (BUS_SILENT)
 HOST_STALL_LOOKBACK = 0.25  # s before the stop's status in which a host stall explains it
 
 
@@ -273,7 +273,7 @@ def timeout_stop(reason: str | None) -> bool:
     emulated bus's server is one of the frozen processes). A servo's own error is not."""
     if not reason:
         return False
-    silent_bus = reason.startswith(_BUS) and reason.endswith(_BUS_SILENT)
+    silent_bus = reason.startswith(_BUS) and reason.endswith(f": {BUS_SILENT}")
     return reason.startswith(TIMEOUT_STOPS) or silent_bus
 
 

@@ -58,11 +58,9 @@ def rotation_rows(yaw: FloatArray, pitch: FloatArray, roll: FloatArray) -> Float
     from shared.body_kernels import rotation_kernel
 
     r = np.empty(yaw.shape + (3, 3))
-    f = np.float64
-    cy, sy = np.asarray(np.cos(yaw), f), np.asarray(np.sin(yaw), f)
-    cp, sp = np.asarray(np.cos(pitch), f), np.asarray(np.sin(pitch), f)
-    cr, sr = np.asarray(np.cos(roll), f), np.asarray(np.sin(roll), f)
-    rotation_kernel(cy, sy, cp, sp, cr, sr, r)
+    rotation_kernel(
+        np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll), r
+    )
     return r
 
 

@@ -65,6 +65,10 @@ FOLLOWER_STATES = ("idle", "preparing", "following", "done", "stopped")
 FLIPPERS = ("alpha_l", "alpha_r", "beta_l", "beta_r")
 JOINTS = ("track_left", "track_right", *FLIPPERS)
 
+BUS_SILENT = "no servo answers"
+"""``servo/state`` ``error`` ending of a bus on which no servo answered in time: ``bus: PORT:
+no servo answers`` (the Dynamixel backend)."""
+
 
 def now() -> float:
     """The sender's wall-clock Unix time (s), for ``stamp``."""

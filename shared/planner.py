@@ -15,7 +15,6 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -388,9 +387,7 @@ class Planner:
             keep = pre == 0
             fails.append(pre[~keep])
             n = int(keep.sum())
-            ph_n = np.empty((n, 2))
-            ph_n[:] = ph
-            parts.append(_Unrolled(np.full(n, side), ph_n, zz_a[keep], pp_a[keep]))
+            parts.append(_Unrolled(np.full(n, side), np.tile(ph, (n, 1)), zz_a[keep], pp_a[keep]))
         fail = np.concatenate(fails) if fails else np.zeros(0, np.int16)
         return _Unrolled.join(parts), fail
 
@@ -526,12 +523,12 @@ class Planner:
                 gam = vertical_first_contact(
                     self.grid,
                     np.concatenate([p[flat] for p in pivots]),
-                    _twice(sgn * heading[flat]),
+                    np.tile(sgn * heading[flat], (2, 1)),
                     length,
                     self.eps_u,
                 )
                 # front: alpha = gamma + theta ; rear: beta = gamma - theta
-                theta = _twice(q[flat, PITCH])
+                theta = np.tile(q[flat, PITCH], 2)
                 a = gam + sgn * theta
                 gmax = hi - sgn * theta
                 a = np.where(gam >= gmax, np.inf, a)
@@ -542,8 +539,8 @@ class Planner:
                 ang[:, nf] = tilted_first_contact(
                     self.grid,
                     np.concatenate([p[nf] for p in pivots]),
-                    _twice(e1[nf]),
-                    _twice(zb[nf]),
+                    np.tile(e1[nf], (2, 1)),
+                    np.tile(zb[nf], (2, 1)),
                     length,
                     np.full(k, lo),
                     np.full(k, hi),
@@ -579,7 +576,7 @@ class Planner:
             return q, np.full(good.size, -1, np.intp), good, worst, _flipper_keys(q, good)
         b = prev.q.shape[0]
         pi = np.repeat(np.arange(b), m)
-        mi = _tiled(np.arange(m), b)
+        mi = np.tile(np.arange(m), b)
         qa = prev.q[pi]
         qb = poses[mi].copy()
         qb[:, fl] = qa[:, fl]
@@ -610,7 +607,7 @@ class Planner:
         opt_ok &= np.abs(opt - prev_f[:, :, None]) <= rate + 1e-9
         ang, ok = _flipper_variants(opt, opt_ok)
         nvar = ang.shape[0] // pi.size
-        p_, m_ = _tiled(pi, nvar), _tiled(mi, nvar)
+        p_, m_ = np.tile(pi, nvar), np.tile(mi, nvar)
         # identical children (same pose and flippers from different parents): of those whose
         # parent reaches the flippers within the rate, keep the one whose parent has the
         # lowest accumulated cost
@@ -1043,7 +1040,7 @@ def _flipper_keys(children: FloatArray, pose_of: NDArray[np.intp]) -> _FlipperKe
     key = np.column_stack(
         [
             np.repeat(np.arange(4.0), c),
-            _tiled(pose_of, 4),
+            np.tile(pose_of, 4),
             np.round(children[:, list(FLIPPERS)].T.ravel(), 9),
         ]
     )
@@ -1206,17 +1203,6 @@ def _flipper_variants_loop(
             angs.append(opt[:, four, pick])
             oks.append(opt_ok[:, four, pick].all(axis=1))
     return np.concatenate(angs), np.concatenate(oks)
-
-
-def _twice(a: NDArray[Any]) -> NDArray[Any]:
-    """``np.tile(a, (2, 1))`` (or ``np.tile(a, 2)`` for 1-D ``a``): ``a`` stacked on itself
-    along its first axis, without np.tile's overhead on small arrays."""
-    return np.concatenate([a, a])
-
-
-def _tiled(a: NDArray[Any], n: int) -> NDArray[Any]:
-    """``np.tile(a, n)`` of a 1-D array: n copies one after another."""
-    return np.repeat(a[None, :], n, axis=0).reshape(-1)
 
 
 def _tie_end(rank: NDArray[np.float64], stop: int) -> int:

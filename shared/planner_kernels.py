@@ -107,16 +107,16 @@ def first_variants_kernel(
     k."""
     n = order.shape[0]
     code = np.empty(n, np.int64)
+    front = np.empty(n, np.intp)  # each slot's front and rear option
+    rear = np.empty(n, np.intp)
     for t in range(n):
-        s = order[t]
-        pair = s % c0
-        variant = s // c0
-        front = pair * nv + variant // nv
-        rear = pair * nv + variant % nv
-        key = np.int64(inv[0, front])
-        key = key * counts[1] + inv[1, front]
-        key = key * counts[2] + inv[2, rear]
-        key = key * counts[3] + inv[3, rear]
+        pair, variant = order[t] % c0, order[t] // c0
+        front[t] = pair * nv + variant // nv
+        rear[t] = pair * nv + variant % nv
+        key = np.int64(inv[0, front[t]])
+        key = key * counts[1] + inv[1, front[t]]
+        key = key * counts[2] + inv[2, rear[t]]
+        key = key * counts[3] + inv[3, rear[t]]
         code[t] = key
     by_code = np.argsort(code, kind="mergesort")
     keep = np.zeros(n, np.bool_)
@@ -126,15 +126,10 @@ def first_variants_kernel(
     k = 0
     for t in range(n):
         if keep[t]:
-            s = order[t]
-            pair = s % c0
-            variant = s // c0
-            front = pair * nv + variant // nv
-            rear = pair * nv + variant % nv
-            out[k] = s
-            out_ids[k, 0] = inv[0, front]
-            out_ids[k, 1] = inv[1, front]
-            out_ids[k, 2] = inv[2, rear]
-            out_ids[k, 3] = inv[3, rear]
+            out[k] = order[t]
+            out_ids[k, 0] = inv[0, front[t]]
+            out_ids[k, 1] = inv[1, front[t]]
+            out_ids[k, 2] = inv[2, rear[t]]
+            out_ids[k, 3] = inv[3, rear[t]]
             k += 1
     return k

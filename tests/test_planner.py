@@ -823,7 +823,7 @@ def test_parts_kernel_equals_part_eval(seed: int) -> None:
             np.full(len(layout), support),
             ck.cfg.tol,
             ck._codes,
-            ck._dirs_c,
+            ck.dirs,
             clear,
             fail,
             touching,
@@ -847,11 +847,10 @@ def test_parts_kernel_equals_part_eval(seed: int) -> None:
     assert (fail == CHECKS.index("clearance") + 1).any() and (fail == 0).any()
 
 
-def test_buckets_and_tiles_equal_their_numpy_forms() -> None:
+def test_buckets_count_an_unplaced_flipper_as_zero() -> None:
     """The beam buckets count an unplaced (NaN) flipper as 0 as np.nan_to_num does, with
-    infinite flippers in infinite buckets either way; ``_twice`` and ``_tiled`` are
-    np.tile's."""
-    from shared.planner import _buckets, _tiled, _twice
+    infinite flippers in infinite buckets either way."""
+    from shared.planner import _buckets
 
     cfg = PlannerConfig()
     rng = np.random.default_rng(5)
@@ -864,7 +863,3 @@ def test_buckets_and_tiles_equal_their_numpy_forms() -> None:
         rear = np.floor(np.nan_to_num(0.5 * (q[:, 8] + q[:, 9])) / cfg.bucket_flipper)
     assert np.array_equal(got[:, 4], front) and np.array_equal(got[:, 5], rear)
     assert np.isinf(got[:4, 4]).all() and (got[:, 4] == 0).any()
-    a, m = rng.normal(size=(5, 3)), rng.integers(0, 9, 7)
-    assert np.array_equal(_twice(a), np.tile(a, (2, 1)))
-    assert np.array_equal(_twice(m), np.tile(m, 2))
-    assert np.array_equal(_tiled(m, 4), np.tile(m, 4)) and _tiled(m, 4).dtype == m.dtype

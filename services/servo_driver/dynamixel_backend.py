@@ -100,6 +100,7 @@ from services.servo_driver.dxl_units import (
     units_to_track_speed,
     voltage_to_volts,
 )
+from shared.messages import BUS_SILENT
 from shared.robot import RobotModel
 from shared.service import RateLimiter, log_limited
 
@@ -801,7 +802,7 @@ class DynamixelBackend:
         errors = tuple(None if lost else self._joint_error(j) for j in self._joints)
         error = self._error
         if not lost and all(j.misses >= self.config.miss_limit for j in self._joints):
-            error = f"bus: {self.config.port}: no servo answers"
+            error = f"bus: {self.config.port}: {BUS_SILENT}"
         return BackendState(
             track_left=tracks[0],
             track_right=tracks[1],
