@@ -164,16 +164,16 @@ def assert_run_done(st: Stack, items: list[tuple[float, bytes]], run_id: str | N
             continue
         if s.state == "done":
             return
-        raise_if_host_froze(st, t, s)
+        raise_if_host_froze(st.host, t, s)
         raise AssertionError(f"run {s.run_id} stopped: {s.reason}")
     raise AssertionError(f"run {run_id or ''} has not ended in {len(items)} status samples")
 
 
-def raise_if_host_froze(st: Stack, t: float, s: FollowerStatus) -> None:
+def raise_if_host_froze(host: HostStallWatch, t: float, s: FollowerStatus) -> None:
     """HostFreezeError when status ``s``, received at ``t`` (monotonic), is a stop on a
-    timeout within ``HOST_STALL_LOOKBACK`` s after a host stall."""
+    timeout within ``HOST_STALL_LOOKBACK`` s after a stall ``host`` saw."""
     if s.state == "stopped" and timeout_stop(s.reason):
-        blamed = stalls_overlapping(st.host.stalls(), t - HOST_STALL_LOOKBACK, t)
+        blamed = stalls_overlapping(host.stalls(), t - HOST_STALL_LOOKBACK, t)
         if blamed:
             raise HostFreezeError(
                 f"run {s.run_id} stopped ({s.reason}) while the host froze: {blamed}"
@@ -252,11 +252,19 @@ def latest_status(col: Collector) -> FollowerStatus | None:
 
 
 def start_run(
-    session: zenoh.Session, keys: Keys, status: Collector, ahead: float, since: float = 0.0
+    session: zenoh.Session,
+    keys: Keys,
+    status: Collector,
+    ahead: float,
+    since: float = 0.0,
+    host: HostStallWatch | None = None,
 ) -> str:
     """Execute a run ``ahead`` m straight on from the robot's position in a status received
     after ``since`` (monotonic; after a restart of the world, its new position); returns its
-    id once the robot follows it (target 3 or later)."""
+    id once the robot follows it (target 3 or later).
+
+    A run that ends before that fails at once, naming its reason: HostFreezeError when it
+    stopped on a timeout just after a stall ``host`` saw, else AssertionError."""
 
     def pos() -> tuple[float, float, float] | None:
         items = [d for t, d in status.snapshot() if t > since]
@@ -271,8 +279,18 @@ def start_run(
     run_id = decode(replies[0].ok.payload.to_bytes(), ExecuteReply).run_id
 
     def following() -> bool:
-        s = latest_status(status)
-        return bool(s and s.run_id == run_id and s.state == "following" and s.target_index >= 3)
+        items = status.snapshot()
+        if not items:
+            return False
+        t, data = items[-1]
+        s = decode(data, FollowerStatus)
+        if s.run_id == run_id and s.state in ("done", "stopped"):
+            if host is not None:
+                raise_if_host_froze(host, t, s)
+            raise AssertionError(
+                f"run {run_id} ended ({s.state}: {s.reason}) before the robot followed it"
+            )
+        return s.run_id == run_id and s.state == "following" and s.target_index >= 3
 
     wait_for(following, 60, "the robot following its plan")
     return run_id

@@ -60,7 +60,7 @@ def test_dry_run_moves_nothing(tmp_path: Path) -> None:
             time.sleep(0.2)
         finally:
             status.close()
-        raise_if_host_froze(st, t_end, last)
+        raise_if_host_froze(st.host, t_end, last)
         assert last.state == "stopped" and last.reason, last
         # nothing moves: the flippers never reach configuration 0 (prepare_timeout), or they
         # are there already and the tracks are commanded while the pose stays (pose_frozen)

@@ -18,10 +18,7 @@ import pytest
 from shared.codec import decode, encode, encode_map
 from shared.messages import (
     ErrorReply,
-    ExecuteReply,
-    ExecuteRequest,
     FollowerStatus,
-    PlanRequest,
     ServoState,
     SimJointsCommand,
     StopRequest,
@@ -30,6 +27,7 @@ from tests.system_harness import (
     Collector,
     Stack,
     assert_run_done,
+    rerun_if_host_froze,
     run_end,
     stack,
     start_run,
@@ -43,8 +41,9 @@ MARGIN = 2.0
 POSE_STALE_DEADLINE = 0.100  # s, issue 3
 WATCHDOG_DEADLINE = 0.150  # s
 STOP_DEADLINE = 0.100  # s: "at once" = within a control period plus transport, generously
+WORLD = {"mapper": {"map": MAP}, "sim": {"map": MAP}}
 # METHOD's own 50 ms pose_timeout (not the harness's CI margin): its stop is tested here
-SECTIONS = {"mapper": {"map": MAP}, "sim": {"map": MAP}, "follower": {"pose_timeout": 0.05}}
+SECTIONS = {**WORLD, "follower": {"pose_timeout": 0.05}}
 
 
 def _latest(col: Collector, kind):  # type: ignore[no-untyped-def]
@@ -54,32 +53,6 @@ def _latest(col: Collector, kind):  # type: ignore[no-untyped-def]
 
 def _status(col: Collector) -> FollowerStatus | None:
     return _latest(col, FollowerStatus)
-
-
-def _start_run(st: Stack, status: Collector, goal_ahead: float = 1.0) -> str:
-    pose = wait_for(lambda: _status(status) and _status(status).position, 5, "a pose in status")
-    x, y = pose[0], pose[1]
-    replies = list(
-        st.session.get(
-            st.keys.follower_execute,
-            payload=encode(
-                ExecuteRequest(request=PlanRequest(start=(x, y), goal=(x + goal_ahead, y)))
-            ),
-            timeout=120.0,
-        )
-    )
-    reply = replies[0] if replies else None
-    assert reply is not None and reply.ok is not None, (
-        decode(reply.err.payload.to_bytes(), ErrorReply) if reply is not None else "no reply"
-    )
-    run_id = decode(reply.ok.payload.to_bytes(), ExecuteReply).run_id
-
-    def moving() -> bool:
-        s = _status(status)
-        return bool(s and s.run_id == run_id and s.state == "following" and s.target_index >= 3)
-
-    wait_for(moving, 60, "the robot following its plan")
-    return run_id
 
 
 def _first_after(col: Collector, t_event: float, kind, stopped, what: str) -> float:  # type: ignore[no-untyped-def]
@@ -125,6 +98,7 @@ GARBAGE = [
 ]
 
 
+@rerun_if_host_froze
 def test_malformed_messages_stop_and_pose_loss() -> None:
     with stack(sections=SECTIONS) as st:
         k = st.keys
@@ -170,7 +144,7 @@ def test_malformed_messages_stop_and_pose_loss() -> None:
             assert "Traceback" not in st.output.text()
 
             # 2. follower/stop stops the tracks at once
-            run_id = _start_run(st, status)
+            run_id = start_run(st.session, st.keys, status, ahead=1.0, host=st.host)
             t_stop = time.monotonic()
             st.session.put(k.follower_stop, encode(StopRequest(reason="test")))
             dt_cmd = _first_zero_after(joints, t_stop)
@@ -197,7 +171,7 @@ def test_malformed_messages_stop_and_pose_loss() -> None:
             )
 
             # 3. the tracker bridge dies mid-run: the follower stops the tracks (pose_stale)
-            run_id = _start_run(st, status)
+            run_id = start_run(st.session, st.keys, status, ahead=1.0, host=st.host)
             st.child("tracker_bridge").send_signal(signal.SIGKILL)
             wait_for(lambda: st.child("tracker_bridge").poll() is not None, 5, "bridge gone")
             t_last = poses.snapshot()[-1][0]
@@ -227,21 +201,23 @@ def _restarted_and_a_new_run_succeeds(st: Stack, status: Collector, name: str) -
     since = time.monotonic()
     st.launcher.restart(name)
     assert st.alive(name), f"{name} not seen again"
-    run_id = start_run(st.session, st.keys, status, ahead=0.2, since=since)
+    run_id = start_run(st.session, st.keys, status, ahead=0.2, since=since, host=st.host)
     run_end(status, run_id, 60)
     assert_run_done(st, status.snapshot(), run_id)
     print(f"{name} restarted: seen again, and a new run succeeded")
 
 
+@rerun_if_host_froze
 def test_follower_killed_servo_watchdog_stops_tracks() -> None:
-    with stack(sections=SECTIONS) as st:
+    # the servo watchdog is tested here, not the pose timer: the harness's CI pose_timeout
+    with stack(sections=WORLD) as st:
         k = st.keys
         status = Collector(st.session, k.follower_status)
         joints = Collector(st.session, k.sim_joints_command)
         state = Collector(st.session, k.servo_state)
         commands = Collector(st.session, k.servo_command)
         try:
-            _start_run(st, status)
+            start_run(st.session, st.keys, status, ahead=1.0, host=st.host)
             st.child("follower").send_signal(signal.SIGKILL)
             wait_for(lambda: st.child("follower").poll() is not None, 5, "follower gone")
             t_last = commands.snapshot()[-1][0]

@@ -79,7 +79,7 @@ def _stop_time(poses: Collector, t_event: float, window: float = 0.05) -> float:
 
 
 def _new_run_succeeds(st: Stack, status: Collector, since: float = 0.0) -> None:
-    run_id = start_run(st.session, st.keys, status, ahead=0.2, since=since)
+    run_id = start_run(st.session, st.keys, status, ahead=0.2, since=since, host=st.host)
     run_end(status, run_id, 60)
     assert_run_done(st, status.snapshot(), run_id)
 
@@ -93,7 +93,7 @@ def test_servo_driver_killed_the_motors_stop_themselves(wire: bool) -> None:
         status = Collector(st.session, st.keys.follower_status)
         poses = Collector(st.session, st.keys.tracker_pose)
         try:
-            run_id = start_run(st.session, st.keys, status, ahead=0.5)
+            run_id = start_run(st.session, st.keys, status, ahead=0.5, host=st.host)
             st.child("servo_driver").send_signal(signal.SIGKILL)
             t_kill = time.monotonic()
             dt = _stop_time(poses, t_kill)
@@ -116,7 +116,7 @@ def test_mapper_and_planner_killed_the_run_goes_on_and_new_plans_wait_for_them()
     with stack(sections=SECTIONS) as st:
         status = Collector(st.session, st.keys.follower_status)
         try:
-            run_id = start_run(st.session, st.keys, status, ahead=0.4)
+            run_id = start_run(st.session, st.keys, status, ahead=0.4, host=st.host)
             for name in ("planner", "mapper"):
                 st.child(name).send_signal(signal.SIGKILL)
             # the run in progress goes on to its end on the plan it holds
@@ -152,7 +152,7 @@ def test_sim_killed_the_services_report_their_stale_inputs() -> None:
         status = Collector(st.session, st.keys.follower_status)
         state = Collector(st.session, st.keys.servo_state)
         try:
-            run_id = start_run(st.session, st.keys, status, ahead=0.5)
+            run_id = start_run(st.session, st.keys, status, ahead=0.5, host=st.host)
             st.child("sim").send_signal(signal.SIGKILL)
             t_kill = time.monotonic()
             s = run_end(status, run_id, 5)
@@ -185,7 +185,7 @@ def test_router_killed_the_robot_stops_and_the_services_reconnect() -> None:
         status = Collector(st.session, st.keys.follower_status)
         poses = Collector(st.session, st.keys.tracker_pose)
         try:
-            run_id = start_run(st.session, st.keys, status, ahead=0.5)
+            run_id = start_run(st.session, st.keys, status, ahead=0.5, host=st.host)
             last = decode(poses.snapshot()[-1][1], Pose).position
             st.child("router").send_signal(signal.SIGKILL)
             t_kill = time.monotonic()

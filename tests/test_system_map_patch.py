@@ -58,7 +58,7 @@ def _run_into_a_box(st: Stack, height: float) -> tuple[str, FollowerStatus, floa
     try:
         s0 = wait_for(lambda: (s := latest_status(status)) and s.position and s, 10, "a status")
         x0, y0 = s0.position[0], s0.position[1]
-        run_id = start_run(st.session, st.keys, status, ahead=0.8)
+        run_id = start_run(st.session, st.keys, status, ahead=0.8, host=st.host)
         st.session.put(st.keys.map_patch, encode(_box_patch(st, x0, y0, height)))
         s = run_end(status, run_id, 30)
         assert s.state == "stopped" and s.reason and s.reason.startswith("path_blocked"), s

@@ -107,7 +107,7 @@ def test_operator_commands(tmp_path: Path) -> None:
                 return (t, s) if s.state in ("following", "stopped", "done") else None
 
             t_s, s = wait_for(following_or_ended, 30, "following")
-            raise_if_host_froze(st, t_s, s)
+            raise_if_host_froze(st.host, t_s, s)
             assert s.state == "following", s
             r = _cli(p, "stop", "--reason", "operator test")
             assert r.returncode == 0, r.stderr
@@ -118,7 +118,7 @@ def test_operator_commands(tmp_path: Path) -> None:
 
             s = wait_for(stopped, 2, "stopped")
             if not (s.reason and "operator test" in s.reason):
-                raise_if_host_froze(st, time.monotonic(), s)
+                raise_if_host_froze(st.host, time.monotonic(), s)
             assert s.reason and "operator test" in s.reason
             # an execute with a plan file for another map is refused with the reason
             r = _cli(p, "execute", str(tmp_path / "missing.json"))

@@ -45,7 +45,7 @@ def test_a_run_is_recorded_and_its_report_rebuilt_and_a_killed_recorder_loses_li
         status = Collector(st.session, st.keys.follower_status)
         try:
             # 1. a whole run: recorded, closed after its end, and its report rebuilt
-            run_id = start_run(st.session, st.keys, status, ahead=0.3)
+            run_id = start_run(st.session, st.keys, status, ahead=0.3, host=st.host)
 
             def ended() -> bool:
                 return any(
@@ -69,7 +69,7 @@ def test_a_run_is_recorded_and_its_report_rebuilt_and_a_killed_recorder_loses_li
             assert n_pose >= 0.9 * 100 * (0.3 / 0.05), n_pose  # 100 Hz over >= 6 s of driving
 
             # 2. the recorder killed mid-run: the file holds the run up to its last flush
-            run2 = start_run(st.session, st.keys, status, ahead=0.5)
+            run2 = start_run(st.session, st.keys, status, ahead=0.5, host=st.host)
             time.sleep(2.0)
             st.child("recorder").send_signal(signal.SIGKILL)
             t_kill = time.monotonic()

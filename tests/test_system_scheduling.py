@@ -50,7 +50,7 @@ def test_the_control_path_runs_at_real_time_priority() -> None:
         assert policies == {os.SCHED_FIFO, os.SCHED_OTHER}, policies
         status = Collector(st.session, st.keys.follower_status)
         try:
-            run_id = start_run(st.session, st.keys, status, ahead=0.3)
+            run_id = start_run(st.session, st.keys, status, ahead=0.3, host=st.host)
             run_end(status, run_id, 60)
             assert_run_done(st, status.snapshot(), run_id)
         finally:

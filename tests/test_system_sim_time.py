@@ -57,7 +57,7 @@ def test_a_stall_of_the_whole_world_stalls_its_clock_and_the_run_goes_on() -> No
         status = Collector(st.session, st.keys.follower_status)
         ticks = Collector(st.session, st.keys.sim_clock)
         try:
-            run_id = start_run(st.session, st.keys, status, ahead=0.5)
+            run_id = start_run(st.session, st.keys, status, ahead=0.5, host=st.host)
             sim = st.child("sim")
             t_stop = time.monotonic()
             sim.send_signal(signal.SIGSTOP)
@@ -85,7 +85,7 @@ def test_on_the_world_clock_a_stalled_tracker_bridge_still_stops_the_robot() -> 
     with stack(sections=_sections()) as st:
         status = Collector(st.session, st.keys.follower_status)
         try:
-            run_id = start_run(st.session, st.keys, status, ahead=0.5)
+            run_id = start_run(st.session, st.keys, status, ahead=0.5, host=st.host)
             bridge = st.child("tracker_bridge")
             bridge.send_signal(signal.SIGSTOP)
             try:
@@ -105,7 +105,7 @@ def test_the_world_at_twice_real_time() -> None:
         status = Collector(st.session, st.keys.follower_status)
         ticks = Collector(st.session, st.keys.sim_clock)
         try:
-            run_id = start_run(st.session, st.keys, status, ahead=0.4)
+            run_id = start_run(st.session, st.keys, status, ahead=0.4, host=st.host)
             t0 = time.monotonic()
             run_end(status, run_id, 60)
             assert_run_done(st, status.snapshot(), run_id)
