@@ -147,6 +147,7 @@ def test_mapper_and_planner_killed_the_run_goes_on_and_new_plans_wait_for_them()
             status.close()
 
 
+@rerun_if_host_froze
 def test_sim_killed_the_services_report_their_stale_inputs() -> None:
     with stack(sections=SECTIONS) as st:
         status = Collector(st.session, st.keys.follower_status)

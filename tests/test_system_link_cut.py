@@ -33,6 +33,7 @@ from shared.client import client_session
 from shared.codec import decode
 from shared.demo import free_port
 from shared.deployment import load_deployment
+from shared.host_stalls import HostStallWatch
 from shared.launcher import Launcher, LaunchSpec, ServiceSpec, resolve_command
 from shared.messages import FollowerStatus, Pose, ServoCommand
 from shared.recording import read_recording
@@ -41,6 +42,8 @@ from tests.system_harness import (
     Collector,
     Output,
     latest_status,
+    raise_if_host_froze,
+    rerun_if_host_froze,
     run_end,
     start_run,
     wait_for,
@@ -94,8 +97,16 @@ def _env(**values: object) -> dict[str, str]:
     return {k: v if isinstance(v, str) else json.dumps(v) for k, v in values.items()}
 
 
+@pytest.fixture()
+def host() -> Iterator[HostStallWatch]:
+    """The witness of host freezes for the test's runs."""
+    with HostStallWatch() as watch:
+        yield watch
+
+
+@rerun_if_host_froze
 def test_the_radio_link_cut_mid_run_stops_the_robot_and_nothing_moves_after(
-    netns: tuple[str, str], tmp_path: Path
+    netns: tuple[str, str], host: HostStallWatch, tmp_path: Path
 ) -> None:
     ns, host_if = netns
     rport, bport = free_port(), free_port()
@@ -155,7 +166,7 @@ def test_the_radio_link_cut_mid_run_stops_the_robot_and_nothing_moves_after(
             status = Collector(session, k.follower_status)
             try:
                 wait_for(lambda: latest_status(status), 20, "the robot's status across the link")
-                run_id = start_run(session, k, status, ahead=0.6)
+                run_id = start_run(session, k, status, ahead=0.6, host=host)
                 _ip("link", "set", host_if, "down")  # the radio link is cut
                 t_cut = time.monotonic()
                 time.sleep(4.0)
@@ -173,8 +184,10 @@ def test_the_radio_link_cut_mid_run_stops_the_robot_and_nothing_moves_after(
                 assert latest is not None and latest.run_id == run_id
                 assert latest.state == "stopped", latest
                 t_run2 = time.monotonic()
-                run2 = start_run(session, k, status, ahead=0.2)
+                run2 = start_run(session, k, status, ahead=0.2, host=host)
                 end = run_end(status, run2, 60)
+                if end.state != "done":
+                    raise_if_host_froze(host, time.monotonic(), end)
                 assert end.state == "done", end
             finally:
                 status.close()
