@@ -989,6 +989,83 @@ def _below_angle(y: float, x: float, tan_best: float) -> bool:
     return y < lim - abs(lim) * _ROLL_SKIP_REL
 
 
+_CELL_PAD = 1.0e-12  # m: far above the rounding of a sub-sample's n0 and vt (~1e-17 m)
+
+
+@njit(cache=True, inline="always")
+def _cell_outside(
+    xc: float,
+    yc: float,
+    dz: float,
+    ux: float,
+    uy: float,
+    uz: float,
+    nx: float,
+    ny: float,
+    nz: float,
+    hx: float,
+    hy: float,
+    base_length: float,
+    width: float,
+) -> bool:
+    """Whether every sub-sample in the box centred at (xc, yc) (relative to P), of half
+    sides hx, hy, under column tops at most ``dz`` fails the roll kernel's own "top >=
+    bottom": the column must reach the swept cylinder's lower surface, z >= z_lo >=
+    (-width - n0) / nz, and hold a z in it whose along coordinate a0 + z uz is in
+    [0, base_length]. n0 and a0 are linear in the position: bounded over the box, padded
+    far above their rounding. Requires nz > 0."""
+    n_hi = xc * nx + yc * ny + hx * abs(nx) + hy * abs(ny)
+    z_lo = (-width - n_hi) / nz
+    z_lo -= 1e-9 * (1.0 + abs(z_lo))
+    if dz < z_lo:
+        return True  # the column ends below the cylinder
+    a_c = xc * ux + yc * uy
+    a_pad = hx * abs(ux) + hy * abs(uy)
+    za, zb = z_lo * uz, dz * uz
+    a_lo = a_c - a_pad + min(za, zb)
+    a_hi = a_c + a_pad + max(za, zb)
+    pad = 1e-9 + 1e-12 * (abs(a_c) + abs(za) + abs(zb))
+    return a_hi < -pad or a_lo > base_length + pad
+
+
+@njit(cache=True, inline="always")
+def _cell_below(
+    xc: float,
+    yc: float,
+    dz: float,
+    nx: float,
+    ny: float,
+    nz: float,
+    vx: float,
+    vy: float,
+    hx: float,
+    hy: float,
+    best: float,
+    tan_best: float,
+) -> bool:
+    """Whether no sub-sample in the box centred at (xc, yc) (relative to P), of half sides
+    hx, hy, under column tops at most ``dz`` can change the roll kernel's maximum ``best``
+    (tan ``tan_best``), as each one's own checks would find: its y_top is at most
+    y = n0 + dz nz, and
+
+    - y <= 0 everywhere in the box while best >= 0 (the sub-samples' tie rule), or
+    - y - vt tan_best + |vt tan_best| _ROLL_SKIP_REL < 0 (``_below_angle``) everywhere in
+      it: y - vt tan_best and vt are linear in the position.
+
+    The bounds are padded by _CELL_PAD, far above their rounding. Requires nz > 0."""
+    n_c = xc * nx + yc * ny + dz * nz
+    if best >= 0.0 and n_c + hx * abs(nx) + hy * abs(ny) + _CELL_PAD <= 0.0:
+        return True
+    if math.isnan(tan_best):
+        return False
+    gx = nx - tan_best * vx
+    gy = ny - tan_best * vy
+    vt_c = xc * vx + yc * vy
+    g_hi = n_c - vt_c * tan_best + hx * abs(gx) + hy * abs(gy) + _CELL_PAD
+    rel = (abs(vt_c) + hx * abs(vx) + hy * abs(vy)) * abs(tan_best) * _ROLL_SKIP_REL
+    return g_hi + rel < 0.0
+
+
 @njit(cache=True, inline="always")
 def _atan2_bound(y_hi: float, x_lo: float, x_hi: float) -> float:
     """An upper bound of atan2(y, x) over y <= y_hi and 0 < x_lo <= x <= x_hi."""
@@ -1023,10 +1100,12 @@ def roll_first_contact_kernel(
     sub-samples, so the cells may be visited in any order: block by block, the blocks with
     the highest bound on their elevation first, stopping when no block left can raise the
     maximum (nor reach ``upper``, where a contact blocks). The bound holds for every
-    sub-sample of the block, with a margin far above rounding: the same cells decide. Within
-    a block, a sub-sample certainly below the maximum so far (``_below_angle``) is not
-    evaluated. ``prune`` False visits and evaluates every cell (the tests' reference for the
-    pruning).
+    sub-sample of the block, with a margin far above rounding: the same cells decide. A
+    block, and within a visited block a cell, all of whose sub-samples are outside the
+    swept solid (``_cell_outside``) or certainly below the maximum so far (``_cell_below``)
+    is skipped, and so is a sub-sample certainly below it (``_below_angle``): each skip is
+    one the sub-samples' own checks would make, so the result is the same to the bit.
+    ``prune`` False visits and evaluates every cell (the tests' reference for the pruning).
     """
     n = p.shape[0]
     radius = 0.5 * np.hypot(base_length, width) + h
@@ -1040,6 +1119,7 @@ def roll_first_contact_kernel(
     b_bound = np.empty(nb_max)
     b_row = np.empty(nb_max, np.intp)
     b_col = np.empty(nb_max, np.intp)
+    b_box = np.empty((nb_max, 5))  # a block's box: centre, half sides (relative to P), top
     row_lo = np.empty(2 * w + 1, np.intp)
     row_hi = np.empty(2 * w + 1, np.intp)
     for i in range(n):
@@ -1061,6 +1141,7 @@ def roll_first_contact_kernel(
         up = upper[i]
         flat = abs(uz) < 1e-12
         inv_nz = 1.0 / nz
+        cell_skip = prune and nz > 1e-9 and eps > 0.0
         inv_uz = 1.0 / uz if not flat else 0.0
         # the columns each row may keep (as the plain row by row scan visits them)
         for dr in range(-w, w + 1):
@@ -1100,6 +1181,14 @@ def roll_first_contact_kernel(
                     # e_hi = atan2(n0 + top nz, vt) with top <= D - pz
                     y_hi = n_hi + (top - pzi) * nz + 1e-9
                     bound = _atan2_bound(y_hi, x_lo, x_hi)
+                    bxc, byc = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+                    bhx, bhy = 0.5 * (x1 - x0), 0.5 * (y1 - y0)
+                    if cell_skip and _cell_outside(
+                        bxc, byc, top - pzi, ux, uy, uz, nx, ny, nz, bhx, bhy, base_length, width
+                    ):
+                        continue  # no sub-sample of the block is in the swept solid
+                    b_box[nb, 0], b_box[nb, 1], b_box[nb, 2], b_box[nb, 3] = bxc, byc, bhx, bhy
+                    b_box[nb, 4] = top - pzi
                 b_bound[nb] = bound
                 b_row[nb] = br
                 b_col[nb] = bc
@@ -1113,6 +1202,21 @@ def roll_first_contact_kernel(
                 break
             if b_bound[j] < up and b_bound[j] <= best:
                 break  # neither this block nor any later one can change the maximum
+            if cell_skip and _cell_below(
+                b_box[j, 0],
+                b_box[j, 1],
+                b_box[j, 4],
+                nx,
+                ny,
+                nz,
+                vx,
+                vy,
+                b_box[j, 2],
+                b_box[j, 3],
+                best,
+                tan_best,
+            ):
+                continue  # nor this block's sub-samples; a later block's may
             br, bc = b_row[j], b_col[j]
             ra, rb = _block_rows(br, bs, r0, w)
             for row in range(ra, rb + 1):
@@ -1131,6 +1235,13 @@ def roll_first_contact_kernel(
                     ):
                         continue
                     dz = _lookup(d, row, col) - pzi
+                    if cell_skip and (
+                        _cell_outside(
+                            xc, yc, dz, ux, uy, uz, nx, ny, nz, inset, inset, base_length, width
+                        )
+                        or _cell_below(xc, yc, dz, nx, ny, nz, vx, vy, inset, inset, best, tan_best)
+                    ):
+                        continue  # no sub-sample of the cell can change the maximum
                     for s in range(5):
                         lx = xc + sub_x[s]
                         ly = yc + sub_y[s]

@@ -401,6 +401,48 @@ def test_roll_kernel_pruning_equals_numpy(seed: int, block: int) -> None:
     assert not np.array_equal(low, got)
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_roll_kernel_skips_equal_every_cell_at_the_sweeps_edges(seed: int) -> None:
+    """The cell and block skips (outside the swept solid, below the maximum) where they
+    are tight: ground just around the swept cylinder's lowest reach below the axis (a body
+    over a drop-off, the maximum near -90 deg), steep axes (the along slab decides) and
+    columns that rise through it; bit for bit what visiting every cell gives."""
+    rng = np.random.default_rng(900 + seed)
+    h, width, length = 0.003, 0.12, 0.145
+    rows, cols = 160, 160
+    d = np.full((rows, cols), 0.0)
+    d += rng.choice([0.0, 0.003], (rows, cols)) * (seed % 2)
+    posts = rng.random((rows, cols)) < 0.0005
+    d[posts] = rng.uniform(0.0, 0.05, posts.sum())  # a few posts
+    g = Grid(d, h, (0.0, 0.0))
+    n = 300
+    x = rng.uniform(0.2, 0.28, n)
+    y = rng.uniform(0.2, 0.28, n)
+    # the axis from just above the ground to just past the cylinder's reach above it, half
+    # of them where the ground grazes the cylinder's bottom (its lowest counted point,
+    # vt = eps, is sqrt(width^2 - eps^2) below the axis)
+    z = rng.uniform(0.0, width + 0.01, n)
+    z[: n // 2] = math.sqrt(width**2 - (2 * h) ** 2) + rng.uniform(-1e-3, 1e-3, n // 2)
+    yaw = rng.uniform(0, 2 * math.pi, n)
+    pitch = rng.uniform(-1.2, 1.2, n)
+    pitch[::4] = 0.0
+    u = rotation(yaw, pitch, np.zeros(n))[:, :, 0]
+    v = np.column_stack([np.sin(yaw), -np.cos(yaw), np.zeros(n)])
+    v[::2] *= -1.0
+    up = rng.uniform(0.3, 1.2, n)
+    p = np.ascontiguousarray(np.column_stack([x, y, z]))
+    u, v = np.ascontiguousarray(u), np.ascontiguousarray(v)
+    out = {}
+    for prune in (True, False):
+        out[prune] = np.empty(n)
+        roll_first_contact_kernel(
+            *_grid_args(g), g.blocks(8), 8, prune, p, u, v, length, width, up, 2 * h, out[prune]
+        )
+    assert np.array_equal(out[True], out[False])
+    assert np.isfinite(out[False]).sum() > n // 2
+    assert (out[False] < -1.0).any()  # maxima near the cylinder's lowest reach
+
+
 @pytest.mark.parametrize("seed", range(6))
 @pytest.mark.parametrize("block", [1, 3, 8])
 def test_tilted_kernel_pruning_equals_numpy(seed: int, block: int) -> None:
