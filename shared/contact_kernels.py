@@ -638,6 +638,7 @@ def sweep_verdicts_kernel(
             bad[t] = True
 
 
+_TRACE_PAD = 1.0e-7  # m: far above the tolerance of a vertex of _tilted_cell (~1e-9 m)
 _WRAP_TURNS = 4.0 * np.pi  # |angle| up to which ``_tilted_cell`` wraps by whole turns
 
 
@@ -665,6 +666,43 @@ def _tilted_normals(
             unit[ii, 0] = 0.0
             unit[ii, 1] = 0.0
             unit[ii, 2] = 0.0
+
+
+@njit(cache=True, inline="always")
+def _plane_misses(
+    cx: float,
+    cy: float,
+    hx: float,
+    hy: float,
+    dd: float,
+    nx: float,
+    ny: float,
+    nz: float,
+    ll: float,
+    trace: float,
+) -> bool:
+    """Whether the column over the rectangle centred at (cx, cy) (relative to the pivot),
+    of half sides hx, hy and top dd, certainly has no point of the plane through the pivot
+    with normal (nx, ny, nz) within the disc of squared radius ll (so ``_tilted_cell`` finds
+    no vertex): every point of the rectangle has |nx x + ny y| > ``trace`` (see the
+    kernel), or the plane's height over it, linear, is everywhere above the column's top
+    or outside the ball. Padded by _TRACE_PAD in position, far above the vertices'
+    tolerances."""
+    if abs(cx * nx + cy * ny) - (hx + _TRACE_PAD) * abs(nx) - (hy + _TRACE_PAD) * abs(ny) > trace:
+        return True
+    ex = max(abs(cx) - hx, 0.0)
+    ey = max(abs(cy) - hy, 0.0)
+    near2 = ex * ex + ey * ey  # the rectangle's nearest horizontal distance, squared
+    if near2 > ll * (1.0 + 1e-9) + _TRACE_PAD:
+        return True
+    if abs(nz) < 1e-6:
+        return False  # a (nearly) vertical plane: its height over the rectangle is unbounded
+    spread = (abs(nx) * hx + abs(ny) * hy) / abs(nz)
+    z_c = -(nx * cx + ny * cy) / nz
+    pad = _TRACE_PAD * (1.0 + (abs(nx) + abs(ny)) / abs(nz)) + 1e-8 * abs(dd)
+    z_lo, z_hi = z_c - spread - pad, z_c + spread + pad
+    reach = np.sqrt(max(ll - near2, 0.0)) * (1.0 + 1e-9) + _TRACE_PAD
+    return z_lo > dd or z_lo > reach or z_hi < -reach
 
 
 @njit(cache=True, inline="always")
@@ -792,8 +830,10 @@ def tilted_first_contact_kernel(
     highest D, grown by 1e-6 m, in a disc grown by 1e-6) has the largest vertex angle, which
     bounds the angle of every cell in it; stopping when no block left can raise the maximum
     nor reach ``upper``. Blocks near the pivot, or whose vertices span nearly a half turn or
-    come near the back of the range, are never skipped. ``prune`` False visits every cell (the
-    tests' reference for the pruning).
+    come near the back of the range, are never skipped. The blocks and cells whose column
+    certainly misses the part of the plane within the disc are (``_plane_misses``: a vertex
+    in the disc would have to lie near the plane's trace, below the column's top and in the
+    ball). ``prune`` False visits every cell (the tests' reference for the pruning).
 
     Meant for finite ranges narrower than a half turn (the flippers'). A vertex exactly at
     ``upper`` (a contact there blocks) or exactly at the back of the range is a tie that
@@ -853,12 +893,24 @@ def tilted_first_contact_kernel(
         a_0[4], a_1[4] = a1z, a2z
         _tilted_normals(a_0, a_1, det, idet, unit)
         normals = (a_0, a_1, det, idet, unit)
-        # the prefilter's octagon, per row: only columns it may keep are visited
+        # the plane's normal: a point q of the plane within the disc has
+        # |nx qx + ny qy| = |nz qz| <= |nz| length hypot(e1z, e2z), so a cell whose square
+        # is farther from the plane's trace (padded far above the vertices' tolerances) has
+        # no vertex in the disc
+        nxp = a1y * a2z - a1z * a2y
+        nyp = a1z * a2x - a1x * a2z
+        nzp = a1x * a2y - a1y * a2x
+        trace = abs(nzp) * length * np.hypot(a1z, a2z) * (1.0 + 1e-9) + _TRACE_PAD
+        band = trace + (half + _TRACE_PAD) * (abs(nxp) + abs(nyp))  # a cell's centre's
+        # the prefilter's octagon (and, pruning, that band), per row: only columns they may
+        # keep are visited
         for dr in range(-w, w + 1):
             cy = oy + (r0 + dr) * h - pyi
             xlo, xhi = -np.inf, np.inf
             for k in range(4):
                 xlo, xhi = _restrict(xlo, xhi, dcx[k], cy * dcy[k], -reach[k], reach[k])
+            if prune:
+                xlo, xhi = _restrict(xlo, xhi, nxp, cy * nyp, -band, band)
             lo, hi = _col_range(xlo, xhi, pxi, ox, h, c0, w)
             row_lo[dr + w] = lo
             row_hi[dr + w] = hi
@@ -883,6 +935,19 @@ def tilted_first_contact_kernel(
                     x1 = ox + cb * h - pxi + half
                     y0 = oy + ra * h - pyi - half
                     y1 = oy + rb * h - pyi + half
+                    if _plane_misses(
+                        0.5 * (x0 + x1),
+                        0.5 * (y0 + y1),
+                        0.5 * (x1 - x0) + grow,
+                        0.5 * (y1 - y0) + grow,
+                        top - pzi + grow,
+                        nxp,
+                        nyp,
+                        nzp,
+                        ll_block,
+                        trace,
+                    ):
+                        continue  # no cell of the block has a vertex in the disc
                     any_c, rmax, rmin, straddle = _tilted_cell(
                         0.5 * (x0 + x1),
                         0.5 * (y0 + y1),
@@ -939,6 +1004,8 @@ def tilted_first_contact_kernel(
                     if not keep:
                         continue
                     dd = _lookup(d, row, col) - pzi
+                    if prune and _plane_misses(cx, cy, half, half, dd, nxp, nyp, nzp, ll, trace):
+                        continue
                     any_c, rmax, rmin, _ = _tilted_cell(
                         cx, cy, half, half, dd, ll, centre, normals, scratch
                     )
