@@ -133,10 +133,14 @@ def _segment_gap(
     by: float,
     bz: float,
     eps: float,
+    end_a: bool = True,
+    end_b: bool = True,
 ) -> tuple[float, bool, bool, float, float, float, float]:
     """One segment a -> b of ``segment_gaps_kernel``: the minimum of z - D, whether it meets
     an unknown or an outside cell, the first and last touching parameters (inf, -inf when
-    none) and the unit horizontal direction (dx, dy)."""
+    none) and the unit horizontal direction (dx, dy). ``end_a``, ``end_b`` False: that end is
+    a point inside a longer segment, not an end of it; the cells whose closed squares hold
+    it only are not counted (the longer segment's walk does not visit them either)."""
     rows, cols = d.shape
     hx, hy = bx - ax, by - ay
     length = np.hypot(hx, hy)
@@ -220,8 +224,12 @@ def _segment_gap(
     # the end points against every cell whose closed square holds them
     for e in range(2):
         if e == 0:
+            if not end_a:
+                continue
             ex, ey, ez, et = ax, ay, az, 0.0
         else:
+            if not end_b:
+                continue
             ex, ey, ez, et = bx, by, bz, length
         vr = (ey - oy) / h
         vc = (ex - ox) / h
@@ -472,6 +480,56 @@ def segment_gaps_kernel(
 
 
 @njit(cache=True, inline="always")
+def _piece_end(a: float, b: float, j: int, pieces: int) -> float:
+    """The coordinate at t = j / pieces along a -> b: a and b themselves at the ends."""
+    if j == 0:
+        return a
+    if j == pieces:
+        return b
+    return a + (j / pieces) * (b - a)
+
+
+@njit(cache=True, inline="always")
+def _piece_sure(
+    bmax: np.ndarray,
+    bs: int,
+    rows: int,
+    cols: int,
+    h: float,
+    ox: float,
+    oy: float,
+    ax: float,
+    ay: float,
+    az: float,
+    bx: float,
+    by: float,
+    bz: float,
+    j0: int,
+    j1: int,
+    pieces: int,
+    tol: float,
+) -> bool:
+    """Whether the piece from t = j0 / pieces to j1 / pieces of a -> b is clear for certain:
+    its lowest end at least tol + 1e-9 above the highest block under its cells (one cell to
+    spare on each side), all inside the grid."""
+    brows, bcols = bmax.shape
+    x0, x1 = _piece_end(ax, bx, j0, pieces), _piece_end(ax, bx, j1, pieces)
+    y0, y1 = _piece_end(ay, by, j0, pieces), _piece_end(ay, by, j1, pieces)
+    z_lo = min(_piece_end(az, bz, j0, pieces), _piece_end(az, bz, j1, pieces))
+    c_lo = int(np.floor((min(x0, x1) - ox) / h)) - 1
+    c_hi = int(np.ceil((max(x0, x1) - ox) / h)) + 1
+    r_lo = int(np.floor((min(y0, y1) - oy) / h)) - 1
+    r_hi = int(np.ceil((max(y0, y1) - oy) / h)) + 1
+    if c_lo < 0 or r_lo < 0 or c_hi >= cols or r_hi >= rows:
+        return False
+    top = -np.inf
+    for br in range(r_lo // bs, min(r_hi // bs, brows - 1) + 1):
+        for bc in range(c_lo // bs, min(c_hi // bs, bcols - 1) + 1):
+            top = max(top, bmax[br, bc])
+    return z_lo - top >= -tol + 1e-9
+
+
+@njit(cache=True, inline="always")
 def _segment_clear(
     d: np.ndarray,
     h: float,
@@ -494,44 +552,44 @@ def _segment_clear(
     rows, cols = d.shape
     if _unwalkable(rows, cols, h, ox, oy, ax, ay, az, bx, by, bz):
         return False  # it leaves the map (or is not a segment)
-    brows, bcols = bmax.shape
-    sure = False
-    if prune:
-        length = np.hypot(bx - ax, by - ay)
-        # the whole segment as one piece first, then pieces of one block's length
-        for pieces in (1, max(1, int(np.ceil(length / (bs * h))))):
-            sure = True
-            for j in range(pieces):
-                t0 = j / pieces
-                t1 = (j + 1) / pieces
-                x0, x1 = ax + t0 * (bx - ax), ax + t1 * (bx - ax)
-                y0, y1 = ay + t0 * (by - ay), ay + t1 * (by - ay)
-                z_lo = min(az + t0 * (bz - az), az + t1 * (bz - az))
-                c_lo = int(np.floor((min(x0, x1) - ox) / h)) - 1
-                c_hi = int(np.ceil((max(x0, x1) - ox) / h)) + 1
-                r_lo = int(np.floor((min(y0, y1) - oy) / h)) - 1
-                r_hi = int(np.ceil((max(y0, y1) - oy) / h)) + 1
-                if c_lo < 0 or r_lo < 0 or c_hi >= cols or r_hi >= rows:
-                    sure = False
-                    break
-                top = -np.inf
-                for br in range(r_lo // bs, min(r_hi // bs, brows - 1) + 1):
-                    for bc in range(c_lo // bs, min(c_hi // bs, bcols - 1) + 1):
-                        top = max(top, bmax[br, bc])
-                if not z_lo - top >= -tol + 1e-9:
-                    sure = False
-                    break
-            if sure or pieces == 1 and length <= bs * h:
-                break
-    if sure:
+    if not prune:
+        gap, unk, out, _, _, _, _ = _segment_gap(d, h, ox, oy, ax, ay, az, bx, by, bz, eps)
+        return not (gap < -tol or unk or out)
+    # the whole segment as one piece first
+    if _piece_sure(bmax, bs, rows, cols, h, ox, oy, ax, ay, az, bx, by, bz, 0, 1, 1, tol):
         return True
-    if prune and _level_candidate(ax, ay, az, bx, by, bz):
+    if _level_candidate(ax, ay, az, bx, by, bz):
         dv = _level_under(level, bs, ax, ay, bx, by, ox, oy, h)
         if not math.isnan(dv):
             gap, _, _, _, _ = _level_segment_gap(ax, ay, az, bx, by, bz, dv, eps)
             return not gap < -tol
-    gap, unk, out, _, _, _, _ = _segment_gap(d, h, ox, oy, ax, ay, az, bx, by, bz, eps)
-    return not (gap < -tol or unk or out)
+    # then pieces of one block's length: each run of pieces not clear for certain is walked
+    pieces = max(1, int(np.ceil(np.hypot(bx - ax, by - ay) / (bs * h))))
+    start = -1
+    for j in range(pieces + 1):
+        sure = j == pieces or (
+            pieces > 1
+            and _piece_sure(
+                bmax, bs, rows, cols, h, ox, oy, ax, ay, az, bx, by, bz, j, j + 1, pieces, tol
+            )
+        )
+        if not sure and start < 0:
+            start = j
+        if sure and start >= 0:
+            gap, unk, out, _, _, _, _ = _segment_gap(
+                d, h, ox, oy,
+                _piece_end(ax, bx, start, pieces),
+                _piece_end(ay, by, start, pieces),
+                _piece_end(az, bz, start, pieces),
+                _piece_end(ax, bx, j, pieces),
+                _piece_end(ay, by, j, pieces),
+                _piece_end(az, bz, j, pieces),
+                eps, start == 0, j == pieces,
+            )  # fmt: skip
+            if gap < -tol or unk or out:
+                return False
+            start = -1
+    return True
 
 
 @njit(cache=True, nogil=True)
@@ -557,11 +615,14 @@ def segments_clear_kernel(
     unknown and past-the-edge cells count as the blocking height). The segment as a whole, or
     else each piece of it of at most one block's length, is clear for certain when its lowest
     end is at least tol + 1e-9 above the highest block under its cells (one cell to spare on
-    each side), all inside the grid. Only segments not shown clear so are evaluated, as
-    ``segment_gaps_kernel`` does (over level blocks (``level``) by the closed form of
-    ``_level_segment_gap``), so ``ok`` is the same either way; it is the walk's too, but
-    where the closed form's gap is within an ulp of -tol. ``prune`` False walks every
-    segment (the tests' reference)."""
+    each side), all inside the grid (``_piece_sure``). A segment not shown clear as a whole
+    is evaluated as ``segment_gaps_kernel`` does, over level blocks (``level``) by the
+    closed form of ``_level_segment_gap``, else walked: only its runs of pieces not clear
+    for certain, each walked from its first piece's start to its last piece's end (the
+    cells of those points' closed squares counted only at the segment's own ends, as its
+    whole walk counts them). ``ok`` is the whole walk's, but where the closed form's gap is
+    within an ulp of -tol, or a walked run's end, interpolated, lies within rounding of a
+    cell line. ``prune`` False walks every segment whole (the tests' reference)."""
     for i in range(a.shape[0]):
         ok[i] = _segment_clear(
             d, h, ox, oy, bmax, level, bs, prune,

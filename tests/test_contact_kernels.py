@@ -525,6 +525,9 @@ def test_segments_clear_equals_segment_gaps(seed: int, block: int) -> None:
     )
     b[:30, :2] = a[:30, :2]  # vertical segments
     b[30:90, 1] = a[30:90, 1]  # along x, as the tracks of a body heading along x
+    # ends on a cell boundary: the cell behind the end counts (its closed square holds it)
+    a[400:500, 0] = g.origin[0] + (np.rint((a[400:500, 0] - g.origin[0]) / h) + 0.5) * h
+    b[450:550, 1] = g.origin[1] + (np.rint((b[450:550, 1] - g.origin[1]) / h) - 0.5) * h
     if seed % 2 == 0:  # level segments at the tolerance
         level = 0.03 - tol + rng.choice([0.0, 1e-12, -1e-12, 1e-9, 2e-9, -1e-9], n)
         a[90:400, 2] = level[90:400]
