@@ -1131,6 +1131,7 @@ def _cell_outside(
     nx: float,
     ny: float,
     nz: float,
+    inv_nz: float,
     hx: float,
     hy: float,
     base_length: float,
@@ -1141,9 +1142,9 @@ def _cell_outside(
     bottom": the column must reach the swept cylinder's lower surface, z >= z_lo >=
     (-width - n0) / nz, and hold a z in it whose along coordinate a0 + z uz is in
     [0, base_length]. n0 and a0 are linear in the position: bounded over the box, padded
-    far above their rounding. Requires nz > 0."""
+    far above their rounding. Requires nz > 0; inv_nz = 1 / nz."""
     n_hi = xc * nx + yc * ny + hx * abs(nx) + hy * abs(ny)
-    z_lo = (-width - n_hi) / nz
+    z_lo = (-width - n_hi) * inv_nz
     z_lo -= 1e-9 * (1.0 + abs(z_lo))
     if dz < z_lo:
         return True  # the column ends below the cylinder
@@ -1312,7 +1313,20 @@ def roll_first_contact_kernel(
                     bxc, byc = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
                     bhx, bhy = 0.5 * (x1 - x0), 0.5 * (y1 - y0)
                     if cell_skip and _cell_outside(
-                        bxc, byc, top - pzi, ux, uy, uz, nx, ny, nz, bhx, bhy, base_length, width
+                        bxc,
+                        byc,
+                        top - pzi,
+                        ux,
+                        uy,
+                        uz,
+                        nx,
+                        ny,
+                        nz,
+                        inv_nz,
+                        bhx,
+                        bhy,
+                        base_length,
+                        width,
                     ):
                         continue  # no sub-sample of the block is in the swept solid
                     b_box[nb, 0], b_box[nb, 1], b_box[nb, 2], b_box[nb, 3] = bxc, byc, bhx, bhy
@@ -1365,7 +1379,20 @@ def roll_first_contact_kernel(
                     dz = _lookup(d, row, col) - pzi
                     if cell_skip and (
                         _cell_outside(
-                            xc, yc, dz, ux, uy, uz, nx, ny, nz, inset, inset, base_length, width
+                            xc,
+                            yc,
+                            dz,
+                            ux,
+                            uy,
+                            uz,
+                            nx,
+                            ny,
+                            nz,
+                            inv_nz,
+                            inset,
+                            inset,
+                            base_length,
+                            width,
                         )
                         or _cell_below(xc, yc, dz, nx, ny, nz, vx, vy, inset, inset, best, tan_best)
                     ):
