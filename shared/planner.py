@@ -277,12 +277,14 @@ class Planner:
             if children.shape[0] == 0:
                 worst = max(worst, worst_early)
                 continue
-            a = self._assess_children(sub, sub_sk, pcost[idx], sub_base, children, pose_of, keys)
+            a, flippers = self._assess_children(
+                sub, sub_sk, pcost[idx], sub_base, children, pose_of, keys
+            )
             good = np.nonzero(a.fail == 0)[0]
             if good.size == 0:
                 worst = max(worst, worst_early, int(a.fail.max()))
                 continue
-            poses_of = _PoseParts(sub_sk, sub_base, pose_of)
+            poses_of = _PoseParts(sub_sk, sub_base, pose_of, flippers, keys[1])
             self._select(sel, children, parent, a, good, prev, stats, width, poses_of)
         return worst, n_children
 
@@ -295,12 +297,12 @@ class Planner:
         children: FloatArray,
         pose_of: NDArray[np.intp],
         keys: _FlipperKeys,
-    ) -> Assessment:
+    ) -> tuple[Assessment, list[PartEval]]:
         """Every configuration check of the children (which passed their transition and
         flipper-option checks), from per-pose and per-flipper parts (``sk``: the poses'
         skeletons, of which the flipper-independent points are used; ``pose_cost``: the poses'
         ``Checker.cost``; ``keys``: the children's ``_flipper_keys``; rows that no child uses
-        are evaluated too)."""
+        are evaluated too), and those flipper parts (each flipper's, of its ``keys`` rows)."""
         ck = self.checker
         # each flipper's distinct (pose, angle): their segments evaluated in one call
         segs = []
@@ -320,7 +322,7 @@ class Planner:
             (fail == 0) & (margin < self.cfg.min_stability_margin), CODE["stability"], fail
         ).astype(np.int16)
         cost = pose_cost[pose_of]
-        return Assessment(fail, clear, sup_l, sup_r, margin, cost)
+        return Assessment(fail, clear, sup_l, sup_r, margin, cost), flippers
 
     def _pose_candidates(
         self, ctx: _Leg, s: float, prev: _Beam | None
@@ -696,13 +698,16 @@ class Planner:
         self, children: FloatArray, poses_of: _PoseParts, idx: NDArray[np.intp]
     ) -> FloatArray:
         """``exact_margins`` of the children ``idx`` (their rows ``children`` (C, NQ)): the
-        touching points of their poses' base parts, evaluated once per pose, and of their
-        flippers, evaluated here."""
+        touching points of their poses' base parts and of their flippers, as
+        ``_assess_children`` evaluated them (each flipper at its angle rounded to 1e-9 rad,
+        the ``_flipper_keys`` row it shares with the children of its pose at that angle:
+        1e-9 rad moves a tip by 1.4e-10 m); the centre of mass at the child's own angles."""
         ck = self.checker
         rows = poses_of.pose_of[idx]
-        sk = poses_of.sk.take(rows)
-        segs = [(*ck.flipper_segment(sk, j, children[:, col]), 1) for j, col in enumerate(FLIPPERS)]
-        parts = [p.subset(rows) for p in poses_of.base] + ck.parts_of(segs, support=False)
+        parts = [p.subset(rows) for p in poses_of.base] + [
+            f.subset(inv[idx])
+            for f, inv in zip(poses_of.flippers, poses_of.flipper_row, strict=True)
+        ]
         return margins_from_parts(parts, cog_xy(ck, children))
 
     # ----------------------------------------------------------------------------------------
@@ -908,11 +913,15 @@ class _LazySweeps:
 @dataclass(frozen=True)
 class _PoseParts:
     """The poses of a batch of children: the poses' skeletons and base parts (left track,
-    right track, belly; each of P poses) and each child's pose (C,)."""
+    right track, belly; each of P poses), each child's pose (C,), and the flippers' parts
+    (alpha_l, alpha_r, beta_l, beta_r; each of its ``_flipper_keys`` rows) with each child's
+    row (C,) in each."""
 
     sk: Skeleton
     base: tuple[PartEval, PartEval, PartEval]
     pose_of: NDArray[np.intp]
+    flippers: list[PartEval]
+    flipper_row: list[NDArray[np.intp]]
 
 
 @dataclass(frozen=True)

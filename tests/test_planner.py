@@ -446,11 +446,13 @@ def test_sweep_ok_checks_each_base_pose_once_and_every_flipper() -> None:
 
 def test_exact_margins_from_pose_parts_equal_exact_margins() -> None:
     """The children's exact stability margins from their poses' base parts (evaluated once
-    per pose) and their own flippers equal ``exact_margins`` of the children, bit for bit:
-    random poses over a step, several children per pose with random flipper angles."""
+    per pose) and the flipper parts their assessment evaluated (once per pose and angle
+    rounded to 1e-9 rad) equal ``exact_margins`` of the children bit for bit where their
+    angles are so rounded, and within 1e-9 m where they are not: random poses over a step,
+    several children per pose with random flipper angles."""
     from shared.checks import exact_margins
     from shared.kinematics import FLIPPERS, skeleton
-    from shared.planner import _PoseParts
+    from shared.planner import _flipper_keys, _PoseParts
 
     robot = _robot()
     emap = load_map("step:angle=20", (0.0, 0.0), (1.5, 0.0))
@@ -469,11 +471,25 @@ def test_exact_margins_from_pose_parts_equal_exact_margins() -> None:
     pose_of = rng.integers(0, m, c)
     children = poses[pose_of]
     children[:, list(FLIPPERS)] = rng.uniform(-1.5, 1.0, (c, 4))
+    children[::7, list(FLIPPERS)] = children[1::7, list(FLIPPERS)][: children[::7].shape[0]]
     idx = rng.permutation(c)[: c // 2]
-    got = planner._exact_margins(children[idx], _PoseParts(sk, base, pose_of), idx)
-    want = exact_margins(planner.checker, children[idx])
-    assert np.array_equal(got, want)
-    assert (want > 0).any() and (want < 0).any() and np.isinf(want).any()
+    for rounded in (True, False):
+        kids = children.copy()
+        if rounded:
+            kids[:, list(FLIPPERS)] = np.round(kids[:, list(FLIPPERS)], 9)
+        keys = _flipper_keys(kids, pose_of)
+        cost = planner.checker.cost(poses)
+        _, flippers = planner._assess_children(poses, sk, cost, base, kids, pose_of, keys)
+        parts = _PoseParts(sk, base, pose_of, flippers, keys[1])
+        got = planner._exact_margins(kids[idx], parts, idx)
+        want = exact_margins(planner.checker, kids[idx])
+        if rounded:
+            assert np.array_equal(got, want)
+        else:
+            assert np.array_equal(np.isinf(got), np.isinf(want))
+            fin = np.isfinite(want)
+            assert np.abs(got[fin] - want[fin]).max() <= 1e-9
+        assert (want > 0).any() and (want < 0).any() and np.isinf(want).any()
 
 
 @pytest.mark.parametrize("seed", range(4))
