@@ -150,12 +150,14 @@ def skeleton(q: FloatArray, robot: RobotModel) -> Skeleton:
 
 def origin_from_reference(
     p_ref: FloatArray,
-    side: int,
+    side: int | NDArray[np.int_],
     yaw: FloatArray,
     pitch: FloatArray,
     roll: FloatArray,
     robot: RobotModel,
 ) -> FloatArray:
-    """O (S_middle,2) from the reference side's S2 (side +1 = left, -1 = right); (..., 3)."""
+    """O (S_middle,2) from the reference side's S2 (side +1 = left, -1 = right: one for all,
+    or one per configuration (...,)); (..., 3)."""
     yb = rotation_rows(yaw, pitch, roll)[..., :, 1]
-    return p_ref - side * 0.5 * robot.geometry.track_separation * yb
+    sgn = np.asarray(side)[..., None]  # +-0.5 separation, exactly, per row or for all
+    return p_ref - sgn * 0.5 * robot.geometry.track_separation * yb

@@ -398,12 +398,9 @@ class Planner:
     ) -> tuple[FloatArray, NDArray[np.int16]]:
         """Poses (M, NQ; flipper angles NaN) of unrolled candidates with the roll of first
         contact, and their failed check (0 = ok)."""
-        q = np.full((cand.z.size, NQ), np.nan)
-        f = np.zeros(cand.z.size, np.int16)
-        for side in (1, -1):
-            m = cand.side == side
-            if m.any():
-                q[m], f[m] = self._roll(ctx, side, cand.ph[m][0], cand.z[m], cand.pitch[m])
+        if cand.z.size == 0:
+            return np.full((0, NQ), np.nan), np.zeros(0, np.int16)
+        q, f = self._roll(ctx, cand.side, cand.ph, cand.z, cand.pitch)
         # some parent must reach the pose within the per-step bounds (roll now known)
         if prev is not None and (f == 0).any():
             ok = np.nonzero(f == 0)[0]
@@ -467,15 +464,23 @@ class Planner:
         return np.asarray(-np.linspace(g2, g1, n + 1))
 
     def _roll(
-        self, ctx: _Leg, side: int, ph: FloatArray, z: FloatArray, pitch: FloatArray
+        self,
+        ctx: _Leg,
+        side: NDArray[np.int_],
+        ph: FloatArray,
+        z: FloatArray,
+        pitch: FloatArray,
     ) -> tuple[FloatArray, NDArray[np.int16]]:
+        """Poses (M, NQ; flipper angles NaN) of M unrolled candidates (reference side (M,),
+        its S2's ground point (M, 2), height and pitch (M,)) with the roll of first
+        contact, and their failed check; each row's its own, whatever the others are."""
         g, lim = self.robot.geometry, self.robot.limits
         m = z.size
         left3 = np.array([-ctx.d[1], ctx.d[0], 0.0])
         axis = np.column_stack([np.cos(pitch) * ctx.d[0], np.cos(pitch) * ctx.d[1], -np.sin(pitch)])
-        toward = np.broadcast_to(-side * left3, (m, 3))
-        upper = (-lim.roll_min if side == 1 else lim.roll_max) * np.ones(m)
-        p_ref = np.column_stack([np.full(m, ph[0]), np.full(m, ph[1]), z])
+        toward = -side[:, None] * left3  # +-left3, exactly
+        upper = np.where(side == 1, -lim.roll_min, lim.roll_max) * np.ones(m)
+        p_ref = np.column_stack([ph[:, 0], ph[:, 1], z])
         e = roll_first_contact(
             self.grid,
             p_ref,
@@ -841,11 +846,7 @@ class _Unrolled:
         zero = np.zeros(self.z.size)
         yaw = np.full(self.z.size, ctx.yaw)
         q = np.zeros((self.z.size, NQ))
-        for side in (1, -1):
-            m = self.side == side
-            q[m, OX : OZ + 1] = origin_from_reference(
-                p_ref[m], side, yaw[m], self.pitch[m], zero[m], robot
-            )
+        q[:, OX : OZ + 1] = origin_from_reference(p_ref, self.side, yaw, self.pitch, zero, robot)
         q[:, YAW], q[:, PITCH] = yaw, self.pitch
         return q
 
