@@ -515,45 +515,44 @@ class Planner:
         m = poses.shape[0]
         q = poses
         xb, zb = sk.x_b, sk.z_b
-        out = np.empty((m, 4))
+        out = np.empty((4, m))  # alpha_l, alpha_r, beta_l, beta_r
         flat = np.abs(q[:, ROLL]) < 1e-12
-        heading = np.column_stack([np.cos(q[:, YAW]), np.sin(q[:, YAW])])
         lo, hi = lim.flipper_min, lim.flipper_max
-        # both sides' front flippers in one call of each contact function, then the rears
-        specs = (
-            ((sk.l1, sk.r1), xb, g.front_flipper_length, 1.0),
-            ((sk.l2, sk.r2), -xb, g.rear_flipper_length, -1.0),
-        )
-        for pair, (pivots, e1, length, sgn) in enumerate(specs):
-            ang = np.empty((2, m))
-            if flat.any():
-                gam = vertical_first_contact(
+        # the four flippers in one call of each contact function (per length, for the tilted
+        # one); front flippers point along x_b, rear ones against it
+        pivots = (sk.l1, sk.r1, sk.l2, sk.r2)
+        sgn = np.array([1.0, 1.0, -1.0, -1.0])
+        lengths = np.array([g.front_flipper_length] * 2 + [g.rear_flipper_length] * 2)
+        if flat.any():
+            nfl = int(flat.sum())
+            heading = np.column_stack([np.cos(q[flat, YAW]), np.sin(q[flat, YAW])])
+            gam = vertical_first_contact(
+                self.grid,
+                np.concatenate([p[flat] for p in pivots]),
+                np.concatenate([s_ * heading for s_ in sgn]),
+                np.repeat(lengths, nfl),
+                self.eps_u,
+            ).reshape(4, nfl)
+            # front: alpha = gamma + theta ; rear: beta = gamma - theta
+            theta = q[flat, PITCH][None, :]
+            a = gam + sgn[:, None] * theta
+            gmax = hi - sgn[:, None] * theta
+            out[:, flat] = np.where(gam >= gmax, np.inf, a)
+        if (~flat).any():
+            nf = ~flat
+            for length in np.unique(lengths):
+                which = np.nonzero(lengths == length)[0]
+                k = which.size * int(nf.sum())
+                out[np.ix_(which, nf)] = tilted_first_contact(
                     self.grid,
-                    np.concatenate([p[flat] for p in pivots]),
-                    np.tile(sgn * heading[flat], (2, 1)),
-                    length,
-                    self.eps_u,
-                )
-                # front: alpha = gamma + theta ; rear: beta = gamma - theta
-                theta = np.tile(q[flat, PITCH], 2)
-                a = gam + sgn * theta
-                gmax = hi - sgn * theta
-                a = np.where(gam >= gmax, np.inf, a)
-                ang[:, flat] = a.reshape(2, -1)
-            if (~flat).any():
-                nf = ~flat
-                k = 2 * int(nf.sum())
-                ang[:, nf] = tilted_first_contact(
-                    self.grid,
-                    np.concatenate([p[nf] for p in pivots]),
-                    np.tile(e1[nf], (2, 1)),
-                    np.tile(zb[nf], (2, 1)),
-                    length,
+                    np.concatenate([pivots[j][nf] for j in which]),
+                    np.concatenate([sgn[j] * xb[nf] for j in which]),
+                    np.tile(zb[nf], (which.size, 1)),
+                    float(length),
                     np.full(k, lo),
                     np.full(k, hi),
-                ).reshape(2, -1)
-            out[:, 2 * pair] = ang[0]
-            out[:, 2 * pair + 1] = ang[1]
+                ).reshape(which.size, -1)
+        out = out.T
         blocked = out == np.inf
         out = np.where(blocked, hi, out)
         out = np.where(out < lo, lo, out)
