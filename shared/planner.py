@@ -345,6 +345,9 @@ class Planner:
                     (prev_p[:, None] - offs[None, :]).ravel(),
                 ]
             )
+        # each side's reference S2 and its heights, then both sides' contact pitches in one
+        # call, then each side's pitch candidates, then both sides' prefilter in one call
+        sides: list[tuple[int, FloatArray, float, FloatArray]] = []
         for side in (1, -1):
             ph = centre + side * 0.5 * g.track_separation * left
             d_p = float(self.grid.at(np.array(ph[0]), np.array(ph[1])))
@@ -360,15 +363,33 @@ class Planner:
                 zs.extend((zr[:, None] + np.asarray(cfg.height_offsets)[None, :]).ravel())
             z = _dedup(np.asarray(zs), _HEIGHT_QUANTUM)
             z = z[z >= d_p - cfg.tol]
-            if z.size == 0:
-                continue
-            piv = np.column_stack([np.full(z.size, ph[0]), np.full(z.size, ph[1]), z])
-            # S2-S1 and S2-S1-S0 held straight, in one call
-            reach = np.repeat([g.base_length, g.base_length + g.front_flipper_length], z.size)
-            g12 = vertical_first_contact(
-                self.grid, np.concatenate([piv, piv]), ctx.d, reach, self.eps_u
-            )
-            g1, g2 = g12[: z.size], g12[z.size :]
+            if z.size:
+                sides.append((side, ph, d_p, z))
+        if not sides:
+            return _Unrolled.join(parts), np.concatenate(fails) if fails else np.zeros(0, np.int16)
+        # S2-S1 and S2-S1-S0 held straight, per side
+        piv = [
+            np.column_stack([np.full(z.size, ph[0]), np.full(z.size, ph[1]), z])
+            for _, ph, _, z in sides
+        ]
+        reach = np.concatenate(
+            [
+                np.repeat([g.base_length, g.base_length + g.front_flipper_length], z.size)
+                for *_, z in sides
+            ]
+        )
+        g12 = vertical_first_contact(
+            self.grid,
+            np.concatenate([np.concatenate([p, p]) for p in piv]),
+            ctx.d,
+            reach,
+            self.eps_u,
+        )
+        chosen: list[tuple[int, FloatArray, float, FloatArray, FloatArray]] = []
+        at0 = 0
+        for side, ph, d_p, z in sides:
+            g1, g2 = g12[at0 : at0 + z.size], g12[at0 + z.size : at0 + 2 * z.size]
+            at0 += 2 * z.size
             # per height: its contact pitches and those near the previous ones, deduplicated
             per_z = []
             for i in range(z.size):
@@ -385,11 +406,28 @@ class Planner:
             if pp_a.size == 0:
                 fails.append(np.array([CODE["pitch_range"]], np.int16))
                 continue
-            pre = self._prefilter(ctx, side, ph, d_p, zz_a, pp_a, prev)
-            keep = pre == 0
-            fails.append(pre[~keep])
-            n = int(keep.sum())
-            parts.append(_Unrolled(np.full(n, side), np.tile(ph, (n, 1)), zz_a[keep], pp_a[keep]))
+            chosen.append((side, ph, d_p, zz_a, pp_a))
+        if chosen:
+            ph_rows = np.concatenate([np.tile(c[1], (c[3].size, 1)) for c in chosen])
+            pre = self._prefilter(
+                ctx,
+                ph_rows,
+                np.concatenate([np.full(c[3].size, c[2]) for c in chosen]),
+                np.concatenate([c[3] for c in chosen]),
+                np.concatenate([c[4] for c in chosen]),
+                prev,
+            )
+            at0 = 0
+            for side, _, _, zz_a, pp_a in chosen:
+                rows = slice(at0, at0 + zz_a.size)
+                keep = pre[rows] == 0
+                fails.append(pre[rows][~keep])
+                parts.append(
+                    _Unrolled(
+                        np.full(int(keep.sum()), side), ph_rows[rows][keep], zz_a[keep], pp_a[keep]
+                    )
+                )
+                at0 += zz_a.size
         fail = np.concatenate(fails) if fails else np.zeros(0, np.int16)
         return _Unrolled.join(parts), fail
 
@@ -416,22 +454,23 @@ class Planner:
     def _prefilter(
         self,
         ctx: _Leg,
-        side: int,
         ph: FloatArray,
-        d_p: float,
+        d_p: FloatArray,
         z: FloatArray,
         pitch: FloatArray,
         prev: _Beam | None,
     ) -> NDArray[np.int16]:
-        """Cheap rejections before the roll is solved (roll-independent facts only):
-        the reference track (its line does not depend on the roll) must be free; a hovering
-        reference S2 must be within a flipper's reach of the ground; some parent must be
-        within the per-step pitch bound and, allowing for any roll, the height bound."""
+        """Cheap rejections before the roll is solved (roll-independent facts only) of M
+        unrolled candidates (the reference S2's ground point (M, 2) and height there, its
+        height and pitch (M,)): the reference track (its line does not depend on the roll)
+        must be free; a hovering reference S2 must be within a flipper's reach of the
+        ground; some parent must be within the per-step pitch bound and, allowing for any
+        roll, the height bound."""
         cfg, g = self.cfg, self.robot.geometry
         m = z.size
         fail = np.zeros(m, np.int16)
         xb = np.column_stack([np.cos(pitch) * ctx.d[0], np.cos(pitch) * ctx.d[1], -np.sin(pitch)])
-        p2 = np.stack([np.full(m, ph[0]), np.full(m, ph[1]), z], axis=1)
+        p2 = np.stack([ph[:, 0], ph[:, 1], z], axis=1)
         # the track's clearance alone (its touching points and flags are not used here)
         track = segment_gaps(self.grid, p2, p2 + g.base_length * xb, cfg.eps)
         fail = np.where(track.min_gap < -cfg.tol, CODE["clearance"], fail)
