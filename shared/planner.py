@@ -698,7 +698,7 @@ class Planner:
             + (np.round(change, 9), np.round(roll, 9), np.round(cost, 12))
         )
         cand = good[order]
-        bucket = _buckets(cfg, children[cand])
+        bucket = [tuple(row) for row in _buckets(cfg, children[cand]).tolist()]
         rank = np.column_stack(
             [np.round(cost, 12), np.round(roll, 9), np.round(change, 9), np.round(hs, 9)]
         )[order]
@@ -707,7 +707,7 @@ class Planner:
             batch: list[int] = []
             seen: set[tuple[float, ...]] = set()
             while pos < cand.size and len(batch) < 2 * self._width:
-                key = tuple(bucket[pos].tolist())
+                key = bucket[pos]
                 if key not in sel.taken and key not in seen:
                     batch.append(pos)
                     seen.add(key)
@@ -723,7 +723,7 @@ class Planner:
             stats["sweeps"] += int(ok.sum()) if prev is not None else 0
             sweeps = _LazySweeps(self.checker, prev, parent[idx], children[idx], ok)
             for j, p in enumerate(batch):
-                key = tuple(bucket[p].tolist())
+                key = bucket[p]
                 if (
                     ok[j]
                     and key not in sel.taken
