@@ -19,7 +19,14 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from shared.contact import Grid, SegmentGaps, segment_gaps, segments_clear, sweep_verdicts
+from shared.contact import (
+    Grid,
+    SegmentGaps,
+    cost_terms,
+    segment_gaps,
+    segments_clear,
+    sweep_verdicts,
+)
 from shared.kinematics import (
     FLIPPERS,
     OX,
@@ -312,11 +319,10 @@ class Checker:
     def cost(self, q: FloatArray) -> FloatArray:
         """Sum over points of the base's middle line of (D - z)^2 (METHOD 5, step 4)."""
         rot = rotation_rows(q[:, YAW], q[:, PITCH], q[:, ROLL])
-        o = q[:, OX : OZ + 1]
-        length = self.robot.geometry.base_length
-        line = o[:, None, :] + (self.cost_t[None, :, None] * length) * rot[:, None, :, 0]
-        d = self.grid.at(line[..., 0], line[..., 1])
-        return np.asarray(np.nansum((d - line[..., 2]) ** 2, axis=1))
+        c = self.cost_t * self.robot.geometry.base_length
+        return np.asarray(
+            np.nansum(cost_terms(self.grid, q[:, OX : OZ + 1], rot[:, :, 0], c), axis=1)
+        )
 
     # ----------------------------------------------------------------------------------------
     def transition(self, qa: FloatArray, qb: FloatArray) -> NDArray[np.int16]:

@@ -304,6 +304,25 @@ def segment_gaps(
     return SegmentGaps(min_gap, unknown, outside, touch_xy, np.stack([touch, touch], axis=1))
 
 
+def cost_terms(grid: Grid, o: FloatArray, xb: FloatArray, c: FloatArray) -> FloatArray:
+    """(D - z)^2 (N, T) at the points o + c[t] xb (o, xb (N, 3), c (T,)), D at the nearest
+    cell (``Grid.at``; NaN where unknown or outside): a compiled loop
+    (``shared.contact_kernels.cost_terms_kernel``), to the bit ``cost_terms_numpy``."""
+    from shared.contact_kernels import cost_terms_kernel
+
+    o_, xb_ = _points(o), _points(xb)
+    cc = np.ascontiguousarray(c, np.float64).reshape(-1)
+    out = np.empty((o_.shape[0], cc.size))
+    cost_terms_kernel(*_grid_args(grid), o_, xb_, cc, out)
+    return out
+
+
+def cost_terms_numpy(grid: Grid, o: FloatArray, xb: FloatArray, c: FloatArray) -> FloatArray:
+    """``cost_terms`` with numpy's broadcasting: the reference."""
+    line = o[:, None, :] + c[None, :, None] * xb[:, None, :]
+    return np.asarray((grid.at(line[..., 0], line[..., 1]) - line[..., 2]) ** 2)
+
+
 def segments_clear(
     grid: Grid, a: FloatArray, b: FloatArray, eps: float, tol: float, block: int = BLOCK
 ) -> NDArray[np.bool_]:
@@ -784,6 +803,7 @@ def warm_up() -> float:
     tilted_first_contact(g, p, x, z, 0.02, np.array([-1.0]), np.array([1.0]))
     vertical_first_contact(g, p, np.array([1.0, 0.0]), 0.02, 0.01)
     roll_first_contact(g, p, x, y, 0.02, 0.02, np.array([1.0]), 0.01)
+    cost_terms(g, p, x, np.array([0.0, 0.5, 1.0]))
     from shared.stability_kernels import children_parts_kernel, group_max_kernel, margins_kernel
 
     margins_kernel(np.zeros((1, 1, 2)), np.ones((1, 1), bool), np.zeros((1, 2)), np.empty(1))

@@ -1576,3 +1576,34 @@ def vertical_candidates_kernel(
             if count < 0:
                 overflow[i] = True
                 break
+
+
+@njit(cache=True, nogil=True)
+def cost_terms_kernel(
+    d: np.ndarray,
+    h: float,
+    ox: float,
+    oy: float,
+    o: np.ndarray,
+    xb: np.ndarray,
+    c: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """``shared.contact.cost_terms``: for points o + c[t] xb (o, xb (N, 3), c (T,)), writes
+    out (N, T) = (D - z)^2 at the nearest cell (``Grid.at``), NaN where unknown or outside;
+    each term by the numpy form's operations in its order."""
+    rows, cols = d.shape
+    for i in range(o.shape[0]):
+        for t in range(c.shape[0]):
+            x = o[i, 0] + c[t] * xb[i, 0]
+            y = o[i, 1] + c[t] * xb[i, 1]
+            z = o[i, 2] + c[t] * xb[i, 2]
+            fx = (x - ox) / h
+            fy = (y - oy) / h
+            out[i, t] = np.nan
+            if abs(fx) < 1e15 and abs(fy) < 1e15:  # not finite or far off: outside
+                col = int(np.rint(fx))
+                row = int(np.rint(fy))
+                if 0 <= row < rows and 0 <= col < cols:
+                    r = d[row, col] - z
+                    out[i, t] = r * r

@@ -20,6 +20,8 @@ from shared.contact import (
     block_level,
     block_level_numpy,
     block_max,
+    cost_terms,
+    cost_terms_numpy,
     roll_first_contact,
     roll_first_contact_numpy,
     segment_gaps,
@@ -823,3 +825,31 @@ def test_contact_functions_refuse_pivots_not_finite_or_absurdly_far(bad: float) 
         tilted_first_contact(g, good, tilted, z, 0.135, np.array([-1.5]), np.array([0.97]))
     with pytest.raises(ValueError, match="finite"):
         roll_first_contact(g, good, tilted, y, 0.145, 0.12, np.array([0.78]), 0.01)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_cost_terms_equal_numpy_bit_for_bit(seed: int) -> None:
+    """The cost's squared height differences along the base's middle line, compiled,
+    against the numpy form exactly: random and stepped terrains with holes, lines leaving
+    the map, points on cell boundaries, non-finite and absurdly far points (outside)."""
+    rng = np.random.default_rng(1300 + seed)
+    g = _grid(rng, stepped=seed % 2 == 0)
+    h = g.resolution
+    rows, cols = g.d.shape
+    n = 400
+    o = np.column_stack(
+        [rng.uniform(-0.05, cols * h, n), rng.uniform(-0.05, rows * h, n), rng.uniform(0, 0.1, n)]
+    )
+    yaw, pitch = rng.uniform(-np.pi, np.pi, n), rng.uniform(-0.6, 0.6, n)
+    xb = np.column_stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), -np.sin(pitch)])
+    o[:40, 0] = g.origin[0] + (np.rint((o[:40, 0] - g.origin[0]) / h) + 0.5) * h  # cell lines
+    o[40:45, 0] = np.nan
+    o[45:50, 1] = np.inf
+    o[50:55, 0] = 1e300
+    c = np.linspace(0.0, 1.0, 11) * 0.145
+    got = cost_terms(g, o, xb, c)
+    with np.errstate(invalid="ignore"):
+        want = cost_terms_numpy(g, o, xb, c)
+    assert np.array_equal(got, want, equal_nan=True)
+    assert np.isnan(got).any() and np.isfinite(got).mean() > 0.1
+    assert np.isnan(got[40:55]).all()
