@@ -23,6 +23,7 @@ from shared.planner_config import PlannerConfig  # noqa: E402
 from shared.robot import load_robot  # noqa: E402
 
 TARGET_PLAN_S = 0.2
+REPEATS = 7
 
 
 def plan_one(name: str, cfg: PlannerConfig) -> tuple[float, float, float, str]:
@@ -55,15 +56,20 @@ def main() -> int:
     # apart, as the planner service does it before it says it is ready
     warm = warm_up()
     load, infl, plan, outcome = plan_one("step_20", cfg)
-    verdict = "PASS" if plan <= TARGET_PLAN_S else "MISS"
+    # the first plan in the process, then the median of REPEATS more (the host drifts by
+    # 5-10 % over minutes): the verdict is on the median
+    again = sorted(plan_one("step_20", cfg)[2] for _ in range(REPEATS))
+    median = again[REPEATS // 2]
+    verdict = "PASS" if median <= TARGET_PLAN_S else "MISS"
     print("| what | measured | target |")
     print("|---|---|---|")
     print(f"| compile or load the planner's kernels (once per process) | {warm:.2f} s | - |")
     print(f"| load step_20.png | {load * 1e3:.1f} ms | - |")
     print(f"| inflate 800x800 @ 3 mm | {infl * 1e3:.1f} ms | <= 40 ms |")
     print(
-        f"| plan step_20 (step 0.015 m): {outcome} | {plan:.2f} s "
-        f"| <= {TARGET_PLAN_S} s {verdict} |"
+        f"| plan step_20 (step 0.015 m): {outcome} | first {plan:.3f} s, median of "
+        f"{REPEATS} more {median:.3f} s (min {again[0]:.3f}, max {again[-1]:.3f}) "
+        f"| <= {TARGET_PLAN_S} s {verdict} ({median / TARGET_PLAN_S:.2f}x) |"
     )
     if args.all:
         names = sorted(p.stem for p in (shared_data_dir() / "star-center-maps").glob("*.png"))
