@@ -242,17 +242,25 @@ class Checker:
         return self.part(*self.flipper_segment(sk, which, angle))
 
     def flipper_segment(
-        self, sk: Skeleton, which: int, angle: FloatArray
+        self,
+        sk: Skeleton,
+        which: int,
+        angle: FloatArray,
+        rows: NDArray[np.intp] | None = None,
     ) -> tuple[FloatArray, FloatArray]:
-        """Pivot and tip (U, 3) of flipper ``which`` at ``angle`` (U,)."""
+        """Pivot and tip (U, 3) of flipper ``which`` at ``angle`` (U,); with ``rows`` (U,),
+        of the skeleton's configurations ``rows`` (what ``sk.take(rows)`` would give, the
+        points it needs alone taken)."""
         g = self.robot.geometry
         c, s_ = np.cos(angle)[:, None], np.sin(angle)[:, None]
+        piv = (sk.l1, sk.r1, sk.l2, sk.r2)[which]
+        xb, zb = sk.x_b, sk.z_b
+        if rows is not None:
+            piv, xb, zb = piv[rows], xb[rows], zb[rows]
         if which < 2:
-            piv = sk.l1 if which == 0 else sk.r1
-            tip = piv + g.front_flipper_length * (c * sk.x_b + s_ * sk.z_b)
+            tip = piv + g.front_flipper_length * (c * xb + s_ * zb)
         else:
-            piv = sk.l2 if which == 2 else sk.r2
-            tip = piv + g.rear_flipper_length * (-c * sk.x_b + s_ * sk.z_b)
+            tip = piv + g.rear_flipper_length * (-c * xb + s_ * zb)
         return piv, tip
 
     def parts(self, q: FloatArray, support: bool = True) -> list[PartEval]:

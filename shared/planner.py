@@ -308,7 +308,7 @@ class Planner:
         segs = []
         distinct, invs = keys
         for j, rows in enumerate(distinct):
-            piv, tip = ck.flipper_segment(sk.take(rows[:, 0].astype(np.intp)), j, rows[:, 1])
+            piv, tip = ck.flipper_segment(sk, j, rows[:, 1], rows[:, 0].astype(np.intp))
             segs.append((piv, tip, 1))
         flippers = ck.parts_of(segs)
         cog_proj = cog_xy(ck, poses)[pose_of] @ ck.dirs.T  # (C, K), the children's rows
