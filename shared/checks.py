@@ -324,13 +324,13 @@ class Checker:
         fail = np.where(rng != 0, rng, fail).astype(np.int16)
         return Assessment(fail, clear, sup_l, sup_r, margin, self.cost(q))
 
-    def cost(self, q: FloatArray) -> FloatArray:
-        """Sum over points of the base's middle line of (D - z)^2 (METHOD 5, step 4)."""
-        rot = rotation_rows(q[:, YAW], q[:, PITCH], q[:, ROLL])
+    def cost(self, q: FloatArray, x_b: FloatArray | None = None) -> FloatArray:
+        """Sum over points of the base's middle line of (D - z)^2 (METHOD 5, step 4);
+        ``x_b``: the configurations' body x axes (N, 3), when known (their skeleton's)."""
+        if x_b is None:
+            x_b = rotation_rows(q[:, YAW], q[:, PITCH], q[:, ROLL])[:, :, 0]
         c = self.cost_t * self.robot.geometry.base_length
-        return np.asarray(
-            np.nansum(cost_terms(self.grid, q[:, OX : OZ + 1], rot[:, :, 0], c), axis=1)
-        )
+        return np.asarray(np.nansum(cost_terms(self.grid, q[:, OX : OZ + 1], x_b, c), axis=1))
 
     # ----------------------------------------------------------------------------------------
     def transition(self, qa: FloatArray, qb: FloatArray) -> NDArray[np.int16]:

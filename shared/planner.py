@@ -249,7 +249,7 @@ class Planner:
             return worst, 0
         # children's cost is their pose's cost and each beam bucket holds one pose: place the
         # flippers of the cheapest poses first and stop as soon as the beam is full
-        pcost = self.checker.cost(poses)
+        pcost = self.checker.cost(poses, sk.x_b)
         order = np.lexsort((np.round(np.abs(poses[:, ROLL]), 9), np.round(pcost, 12)))
         # the cheapest pose of each bucket first, the others only if those fail
         first, _ = unique_rows(_buckets(self.cfg, poses[order]))
