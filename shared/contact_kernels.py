@@ -61,6 +61,21 @@ def _crossing(
 
 
 @njit(cache=True, inline="always")
+def _next_crossing(
+    c0: float, sgn: float, comp: float, k: int, pos: float, org: float, h: float, t: float
+) -> int:
+    """The first index from k on of the crossings of ``_crossing`` beyond t (k itself when
+    there are none: comp = 0)."""
+    if comp == 0.0:
+        return k
+    # about h / |comp| apart: start near the answer, then step to it
+    k = max(k, k + int((t - _crossing(c0, sgn, comp, k, pos, org, h)) * abs(comp) / h) - 1)
+    while _crossing(c0, sgn, comp, k, pos, org, h) <= t:
+        k += 1
+    return k
+
+
+@njit(cache=True, inline="always")
 def _restrict(
     lo: float, hi: float, c: float, rest: float, a: float, b: float
 ) -> tuple[float, float]:
@@ -133,14 +148,18 @@ def _segment_gap(
     by: float,
     bz: float,
     eps: float,
-    end_a: bool = True,
-    end_b: bool = True,
+    skip: np.ndarray,
+    per_piece: float,
 ) -> tuple[float, bool, bool, float, float, float, float]:
     """One segment a -> b of ``segment_gaps_kernel``: the minimum of z - D, whether it meets
     an unknown or an outside cell, the first and last touching parameters (inf, -inf when
-    none) and the unit horizontal direction (dx, dy). ``end_a``, ``end_b`` False: that end is
-    a point inside a longer segment, not an end of it; the cells whose closed squares hold
-    it only are not counted (the longer segment's walk does not visit them either)."""
+    none) and the unit horizontal direction (dx, dy).
+
+    With ``per_piece`` > 0 the segment is in ``skip.shape[0]`` pieces of 1 / per_piece of
+    horizontal length each, and the walk passes over the cells whose intervals lie within
+    runs of pieces flagged in ``skip`` (the caller has shown that none of them matters),
+    picking up the walk's own crossings after each run; the other cells, and the ends', are
+    evaluated exactly as the walk of every cell (per_piece 0) evaluates them."""
     rows, cols = d.shape
     hx, hy = bx - ax, by - ay
     length = np.hypot(hx, hy)
@@ -164,7 +183,27 @@ def _segment_gap(
     t_last = -np.inf
     prev = 0.0
     first = True
+    n_skip = skip.shape[0] if per_piece > 0.0 else 0
     while True:
+        if n_skip:
+            j = int(prev * per_piece)
+            if j < n_skip and skip[j]:
+                # the next intervals start within skipped pieces: on to the one that holds
+                # the end of their run, with the walk's own crossings (or done)
+                j_end = j
+                while j_end + 1 < n_skip and skip[j_end + 1]:
+                    j_end += 1
+                if j_end + 1 >= n_skip:
+                    break
+                t_end = (j_end + 1) / per_piece
+                kx = _next_crossing(cx0, sx, cmx, kx, ax, ox, h, t_end)
+                ky = _next_crossing(cy0, sy, cmy, ky, ay, oy, h, t_end)
+                tx = _crossing(cx0, sx, cmx, kx, ax, ox, h)
+                ty = _crossing(cy0, sy, cmy, ky, ay, oy, h)
+                if cmx != 0.0 and kx > 0:
+                    prev = max(prev, _crossing(cx0, sx, cmx, kx - 1, ax, ox, h))
+                if cmy != 0.0 and ky > 0:
+                    prev = max(prev, _crossing(cy0, sy, cmy, ky - 1, ay, oy, h))
         if tx <= ty:
             v = tx
             kx += 1
@@ -224,12 +263,8 @@ def _segment_gap(
     # the end points against every cell whose closed square holds them
     for e in range(2):
         if e == 0:
-            if not end_a:
-                continue
             ex, ey, ez, et = ax, ay, az, 0.0
         else:
-            if not end_b:
-                continue
             ex, ey, ez, et = bx, by, bz, length
         vr = (ey - oy) / h
         vc = (ex - ox) / h
@@ -456,7 +491,7 @@ def segment_gaps_kernel(
             gap, unk, out, t_first, t_last, dx, dy = np.nan, False, True, np.inf, -np.inf, 1.0, 0.0
         elif math.isnan(dv):
             gap, unk, out, t_first, t_last, dx, dy = _segment_gap(
-                d, h, ox, oy, ax, ay, az, bx, by, bz, eps
+                d, h, ox, oy, ax, ay, az, bx, by, bz, eps, _NO_PIECES, 0.0
             )
         else:
             gap, t_first, t_last, dx, dy = _level_segment_gap(ax, ay, az, bx, by, bz, dv, eps)
@@ -477,6 +512,10 @@ def segment_gaps_kernel(
             touch_xy[i, 0, 1] = ay
             touch_xy[i, 1, 0] = ax
             touch_xy[i, 1, 1] = ay
+
+
+_NO_PIECES = np.zeros(0, np.bool_)  # ``_segment_gap`` evaluating every cell
+_MAX_PIECES = 256  # pieces of one segment whose cells the clearance verdict may skip
 
 
 @njit(cache=True, inline="always")
@@ -547,13 +586,17 @@ def _segment_clear(
     bz: float,
     eps: float,
     tol: float,
+    sure: np.ndarray,
 ) -> bool:
-    """One segment's verdict of ``segments_clear_kernel`` (see there)."""
+    """One segment's verdict of ``segments_clear_kernel`` (see there); ``sure``: scratch
+    for the flags of up to its length of pieces (more: the walk evaluates every cell)."""
     rows, cols = d.shape
     if _unwalkable(rows, cols, h, ox, oy, ax, ay, az, bx, by, bz):
         return False  # it leaves the map (or is not a segment)
     if not prune:
-        gap, unk, out, _, _, _, _ = _segment_gap(d, h, ox, oy, ax, ay, az, bx, by, bz, eps)
+        gap, unk, out, _, _, _, _ = _segment_gap(
+            d, h, ox, oy, ax, ay, az, bx, by, bz, eps, _NO_PIECES, 0.0
+        )
         return not (gap < -tol or unk or out)
     # the whole segment as one piece first
     if _piece_sure(bmax, bs, rows, cols, h, ox, oy, ax, ay, az, bx, by, bz, 0, 1, 1, tol):
@@ -563,33 +606,20 @@ def _segment_clear(
         if not math.isnan(dv):
             gap, _, _, _, _ = _level_segment_gap(ax, ay, az, bx, by, bz, dv, eps)
             return not gap < -tol
-    # then pieces of one block's length: each run of pieces not clear for certain is walked
-    pieces = max(1, int(np.ceil(np.hypot(bx - ax, by - ay) / (bs * h))))
-    start = -1
-    for j in range(pieces + 1):
-        sure = j == pieces or (
-            pieces > 1
-            and _piece_sure(
+    # then pieces of one block's length: the walk skips the cells of those clear for certain
+    length = np.hypot(bx - ax, by - ay)
+    pieces = max(1, int(np.ceil(length / (bs * h))))
+    per_piece = 0.0
+    if 1 < pieces <= sure.shape[0]:
+        for j in range(pieces):
+            sure[j] = _piece_sure(
                 bmax, bs, rows, cols, h, ox, oy, ax, ay, az, bx, by, bz, j, j + 1, pieces, tol
             )
-        )
-        if not sure and start < 0:
-            start = j
-        if sure and start >= 0:
-            gap, unk, out, _, _, _, _ = _segment_gap(
-                d, h, ox, oy,
-                _piece_end(ax, bx, start, pieces),
-                _piece_end(ay, by, start, pieces),
-                _piece_end(az, bz, start, pieces),
-                _piece_end(ax, bx, j, pieces),
-                _piece_end(ay, by, j, pieces),
-                _piece_end(az, bz, j, pieces),
-                eps, start == 0, j == pieces,
-            )  # fmt: skip
-            if gap < -tol or unk or out:
-                return False
-            start = -1
-    return True
+        per_piece = pieces / length
+    gap, unk, out, _, _, _, _ = _segment_gap(
+        d, h, ox, oy, ax, ay, az, bx, by, bz, eps, sure[:pieces], per_piece
+    )
+    return not (gap < -tol or unk or out)
 
 
 @njit(cache=True, nogil=True)
@@ -617,16 +647,16 @@ def segments_clear_kernel(
     end is at least tol + 1e-9 above the highest block under its cells (one cell to spare on
     each side), all inside the grid (``_piece_sure``). A segment not shown clear as a whole
     is evaluated as ``segment_gaps_kernel`` does, over level blocks (``level``) by the
-    closed form of ``_level_segment_gap``, else walked: only its runs of pieces not clear
-    for certain, each walked from its first piece's start to its last piece's end (the
-    cells of those points' closed squares counted only at the segment's own ends, as its
-    whole walk counts them). ``ok`` is the whole walk's, but where the closed form's gap is
-    within an ulp of -tol, or a walked run's end, interpolated, lies within rounding of a
-    cell line. ``prune`` False walks every segment whole (the tests' reference)."""
+    closed form of ``_level_segment_gap``, else walked, the walk not evaluating the cells
+    within its pieces clear for certain (their gaps are above -tol, none is unknown or
+    outside): every other cell as the whole walk evaluates it, from a, in its order. ``ok``
+    is the whole walk's, but where the closed form's gap is within an ulp of -tol.
+    ``prune`` False walks every cell of every segment (the tests' reference)."""
+    sure = np.empty(_MAX_PIECES, np.bool_)
     for i in range(a.shape[0]):
         ok[i] = _segment_clear(
             d, h, ox, oy, bmax, level, bs, prune,
-            a[i, 0], a[i, 1], a[i, 2], b[i, 0], b[i, 1], b[i, 2], eps, tol,
+            a[i, 0], a[i, 1], a[i, 2], b[i, 0], b[i, 1], b[i, 2], eps, tol, sure,
         )  # fmt: skip
 
 
@@ -645,13 +675,14 @@ def _rows_clear(
     hi: int,
     eps: float,
     tol: float,
+    sure: np.ndarray,
 ) -> bool:
-    """Whether segments lo..hi-1 of a -> b are all clear (``_segment_clear``), stopping at
-    the first that is not."""
+    """Whether segments lo..hi-1 of a -> b are all clear (``_segment_clear``; ``sure`` its
+    scratch), stopping at the first that is not."""
     for k in range(lo, hi):
         if not _segment_clear(
             d, h, ox, oy, bmax, level, bs, True,
-            a[k, 0], a[k, 1], a[k, 2], b[k, 0], b[k, 1], b[k, 2], eps, tol,
+            a[k, 0], a[k, 1], a[k, 2], b[k, 0], b[k, 1], b[k, 2], eps, tol, sure,
         ):  # fmt: skip
             return False
     return True
@@ -683,6 +714,7 @@ def sweep_verdicts_kernel(
     clear (``segments_clear_kernel``'s verdict); each distinct base is checked once, and a
     transition known bad is not checked further."""
     base_state = np.zeros(owner.shape[0], np.int8)  # 0 unknown, 1 clear, 2 not clear
+    sure = np.empty(_MAX_PIECES, np.bool_)
     for s in range(owner.shape[0]):
         t = owner[s]
         if bad[t]:
@@ -690,11 +722,11 @@ def sweep_verdicts_kernel(
         r = base_of[s]
         if base_state[r] == 0:
             clear = _rows_clear(
-                d, h, ox, oy, bmax, level, bs, a, b, r * per, r * per + n_base, eps, tol
+                d, h, ox, oy, bmax, level, bs, a, b, r * per, r * per + n_base, eps, tol, sure
             )
             base_state[r] = 1 if clear else 2
         if base_state[r] == 2 or not _rows_clear(
-            d, h, ox, oy, bmax, level, bs, a, b, s * per + n_base, (s + 1) * per, eps, tol
+            d, h, ox, oy, bmax, level, bs, a, b, s * per + n_base, (s + 1) * per, eps, tol, sure
         ):
             bad[t] = True
 
@@ -748,7 +780,8 @@ def _plane_misses(
     no vertex): every point of the rectangle has |nx x + ny y| > ``trace`` (see the
     kernel), or the plane's height over it, linear, is everywhere above the column's top
     or outside the ball. Padded by _TRACE_PAD in position, far above the vertices'
-    tolerances."""
+    tolerances. The trace test holds for any plane axes; the ball's needs them orthonormal
+    (|q| is the disc's radius then), as the kernel's are (a rotation's columns)."""
     if abs(cx * nx + cy * ny) - (hx + _TRACE_PAD) * abs(nx) - (hy + _TRACE_PAD) * abs(ny) > trace:
         return True
     ex = max(abs(cx) - hx, 0.0)

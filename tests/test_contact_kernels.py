@@ -530,6 +530,11 @@ def test_segments_clear_equals_segment_gaps(seed: int, block: int) -> None:
     # ends on a cell boundary: the cell behind the end counts (its closed square holds it)
     a[400:500, 0] = g.origin[0] + (np.rint((a[400:500, 0] - g.origin[0]) / h) + 0.5) * h
     b[450:550, 1] = g.origin[1] + (np.rint((b[450:550, 1] - g.origin[1]) / h) - 0.5) * h
+    # steep descents over several blocks, from clear for certain into the ground: the cell
+    # that holds the end of a clear run is where the walk picks up again
+    steep = slice(550, 600)
+    b[steep, :2] = a[steep, :2] + rng.uniform(2.0, 4.0, (50, 1)) * block * h * np.array([1.0, 0.3])
+    b[steep, 2] = a[steep, 2] - rng.uniform(0.05, 0.15, 50)
     if seed % 2 == 0:  # level segments at the tolerance
         level = 0.03 - tol + rng.choice([0.0, 1e-12, -1e-12, 1e-9, 2e-9, -1e-9], n)
         a[90:400, 2] = level[90:400]
@@ -571,6 +576,37 @@ def test_segments_clear_equals_segment_gaps(seed: int, block: int) -> None:
         low,
     )
     assert not np.array_equal(low, got)
+
+
+@pytest.mark.parametrize("block", [1, 3, 8])
+def test_segments_clear_walk_resumes_where_the_whole_walk_is(block: int) -> None:
+    """The clearance verdict's walk passes over the cells of pieces clear for certain and
+    resumes in the cell that holds the end of their run (partly in a piece that is not):
+    bit for bit the verdict of walking every cell, on quantised bumps (many pieces of each
+    kind, steep segments whose z leaves a piece's bound within one cell), heights chosen
+    off the tolerance's ties."""
+    rng = np.random.default_rng(1400 + block)
+    h = 0.005
+    d = np.round(rng.uniform(0.0, 0.1, (60, 70)) / 0.05) * 0.05
+    g = Grid(d, h, (0.0, 0.0))
+    n = 4000
+    a = np.column_stack(
+        [rng.uniform(0.0, 70 * h, n), rng.uniform(0.0, 60 * h, n), rng.uniform(0.0, 0.2, n)]
+    )
+    length = rng.uniform(0.5, 8.0, n) * block * h
+    ang = rng.uniform(-np.pi, np.pi, n)
+    ang[::4] = rng.choice([0.0, 0.5 * np.pi, np.pi], n // 4)
+    b = a + np.column_stack(
+        [length * np.cos(ang), length * np.sin(ang), rng.uniform(-0.3, 0.1, n) * length / h * 0.01]
+    )
+    got, every = np.empty(n, bool), np.empty(n, bool)
+    for prune, out in ((True, got), (False, every)):
+        segments_clear_kernel(
+            *_grid_args(g), g.blocks(block), g.levels(block), block, prune,
+            _points(a), _points(b), 0.005, 0.002, out,
+        )  # fmt: skip
+    assert np.array_equal(got, every)
+    assert 0.1 < got.mean() < 0.9
 
 
 @pytest.mark.parametrize("seed", range(8))
