@@ -568,7 +568,7 @@ def _piece_sure(
     return z_lo - top >= -tol + 1e-9
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True)
 def _segment_clear(
     d: np.ndarray,
     h: float,
@@ -660,7 +660,7 @@ def segments_clear_kernel(
         )  # fmt: skip
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True)
 def _rows_clear(
     d: np.ndarray,
     h: float,
