@@ -78,7 +78,14 @@ class LaunchSpec(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     description: str = ""
     config: str | None = Field(None, description="deployment file, relative to the spec")
-    ready_timeout: float = Field(60.0, gt=0, description="s for each service to come up")
+    ready_timeout: float = Field(
+        180.0,
+        gt=0,
+        description=(
+            "s for each service to come up (on a fresh checkout the planner and the follower"
+            " first compile their numba kernels: about 35 s on this 2-core machine)"
+        ),
+    )
     stop_timeout: float = Field(5.0, gt=0, description="s after SIGTERM before SIGKILL")
     services: list[ServiceSpec] = Field(min_length=1)
 

@@ -128,7 +128,7 @@ def stack(
     full_env.update(env or {})
     spec = LaunchSpec(
         services=[ServiceSpec(name=n, command=[COMMANDS[n]]) for n in services],
-        ready_timeout=60.0,
+        ready_timeout=180.0,
     )
     out = Output()
     with HostStallWatch() as host:
