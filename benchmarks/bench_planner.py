@@ -16,11 +16,12 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from shared.contact import warm_up  # noqa: E402
+from shared.elevation import ElevationMap  # noqa: E402
 from shared.inflation import inflate_map  # noqa: E402
 from shared.maps import authors_run_end, load_authors_png, shared_data_dir  # noqa: E402
 from shared.planner import Planner  # noqa: E402
 from shared.planner_config import PlannerConfig  # noqa: E402
-from shared.robot import load_robot  # noqa: E402
+from shared.robot import RobotModel, load_robot  # noqa: E402
 
 TARGET_PLAN_S = 0.2
 REPEATS = 7
@@ -34,12 +35,21 @@ def plan_one(name: str, cfg: PlannerConfig) -> tuple[float, float, float, str]:
     t1 = time.perf_counter()
     inflated = inflate_map(emap, robot.geometry.wheel_radius)
     t2 = time.perf_counter()
+    plan, outcome = time_plan(inflated, robot, name, cfg)
+    return t1 - t0, t2 - t1, plan, outcome
+
+
+def time_plan(
+    inflated: ElevationMap, robot: RobotModel, name: str, cfg: PlannerConfig
+) -> tuple[float, str]:
+    """Seconds to plan over map ``name`` (inflated), with a fresh planner, and the outcome."""
+    t0 = time.perf_counter()
     result = Planner(inflated, robot, cfg).plan((0.0, 0.0), (authors_run_end(name), 0.0))
-    t3 = time.perf_counter()
+    t1 = time.perf_counter()
     outcome = (
         "plan" if result.ok else f"refused ({result.refusal.check} at s={result.refusal.s:.3f})"
     )
-    return t1 - t0, t2 - t1, t3 - t2, outcome
+    return t1 - t0, outcome
 
 
 def main() -> int:
@@ -58,7 +68,12 @@ def main() -> int:
     load, infl, plan, outcome = plan_one("step_20", cfg)
     # the first plan in the process, then the median of REPEATS more (the host drifts by
     # 5-10 % over minutes): the verdict is on the median
-    again = sorted(plan_one("step_20", cfg)[2] for _ in range(REPEATS))
+    robot = load_robot()
+    inflated = inflate_map(
+        load_authors_png(shared_data_dir() / "star-center-maps" / "step_20.png"),
+        robot.geometry.wheel_radius,
+    )
+    again = sorted(time_plan(inflated, robot, "step_20", cfg)[0] for _ in range(REPEATS))
     median = again[REPEATS // 2]
     verdict = "PASS" if median <= TARGET_PLAN_S else "MISS"
     print("| what | measured | target |")

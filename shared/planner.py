@@ -408,13 +408,13 @@ class Planner:
                 continue
             chosen.append((side, ph, d_p, zz_a, pp_a))
         if chosen:
-            ph_rows = np.concatenate([np.tile(c[1], (c[3].size, 1)) for c in chosen])
+            ph_rows = np.concatenate([np.tile(ph, (zz.size, 1)) for _, ph, _, zz, _ in chosen])
             pre = self._prefilter(
                 ctx,
                 ph_rows,
-                np.concatenate([np.full(c[3].size, c[2]) for c in chosen]),
-                np.concatenate([c[3] for c in chosen]),
-                np.concatenate([c[4] for c in chosen]),
+                np.concatenate([np.full(zz.size, d_p) for _, _, d_p, zz, _ in chosen]),
+                np.concatenate([zz for *_, zz, _ in chosen]),
+                np.concatenate([pp for *_, pp in chosen]),
                 prev,
             )
             at0 = 0

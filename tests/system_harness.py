@@ -126,10 +126,7 @@ def stack(
     sections["follower"] = {"pose_timeout": CI_POSE_TIMEOUT, **sections.get("follower", {})}
     full_env = local_env(port, tls=tls, **sections)
     full_env.update(env or {})
-    spec = LaunchSpec(
-        services=[ServiceSpec(name=n, command=[COMMANDS[n]]) for n in services],
-        ready_timeout=180.0,
-    )
+    spec = LaunchSpec(services=[ServiceSpec(name=n, command=[COMMANDS[n]]) for n in services])
     out = Output()
     with HostStallWatch() as host:
         launcher = Launcher(spec, None, env=full_env, out=out, log_dir=log_dir)

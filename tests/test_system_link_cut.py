@@ -145,14 +145,12 @@ def test_the_radio_link_cut_mid_run_stops_the_robot_and_nothing_moves_after(
         services=[
             in_ns(n)
             for n in ("router", "recorder", "sim", "tracker_bridge", "servo_driver", "follower")
-        ],
-        ready_timeout=180.0,
+        ]
     )
     base_spec = LaunchSpec(
         services=[
             ServiceSpec(name=n, command=[COMMANDS[n]]) for n in ("router", "mapper", "planner")
-        ],
-        ready_timeout=180.0,
+        ]
     )
     out = Output()
     robot = Launcher(robot_spec, None, env=robot_env, out=out)
