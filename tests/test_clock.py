@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
 from shared.clock import MONOTONIC, SIM_POLL, ManualClock, SimClock
@@ -237,3 +239,62 @@ def test_the_pacer_wakes_a_lead_before_the_tick_and_waits_for_it() -> None:
     stop.set()
     assert pacer.next(stop, lead=0.01) is None
     assert pacer.wait_due(stop) is False  # tick 3 not due yet, and stopped
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_pacer_gives_the_first_phase_point_after_a_time(seed: int) -> None:
+    """``Pacer.after`` against a walk over the schedule's points t0 + (j + phase) period."""
+    from services.sim.main import Pacer
+
+    rng = np.random.default_rng(seed)
+    pacer = Pacer(float(rng.uniform(0.001, 0.1)))
+    pacer.k = int(rng.integers(0, 50))
+    if seed % 2:
+        pacer.rebase()
+    t0, period = pacer._t0, pacer.period
+    for _ in range(200):
+        phase = float(rng.uniform(0.0, 1.0))
+        t = t0 + float(rng.uniform(-5.0, 60.0)) * period
+        if rng.random() < 0.2:  # on a phase point itself: the next one
+            t = t0 + (int(rng.integers(-5, 60)) + phase) * period
+        j = -10
+        while t0 + (j + phase) * period <= t:
+            j += 1
+        got = pacer.after(t, phase)
+        assert got > t and got == pytest.approx(t0 + (j + phase) * period, abs=1e-9)
+
+
+def test_the_world_steps_between_the_clock_s_ticks() -> None:
+    """``_step_world`` steps once a period of the clock's schedule, ``WORLD_PHASE`` of a
+    period after its ticks (away from the frames' traffic), by the real time elapsed."""
+    from services.sim.main import WORLD_PHASE, Pacer, _step_world
+    from services.sim.motors import MotorCommand
+
+    dt = 0.04
+    ticks = Pacer(dt)
+    steps: list[tuple[float, float]] = []  # (when, how much world time)
+    stop = threading.Event()
+
+    class FakeWorld:
+        flippers = np.zeros(4)
+
+        def step(self, step: float, *_: object) -> None:
+            steps.append((time.monotonic(), step))
+            if len(steps) >= 12:
+                stop.set()
+
+        def joint_state(self) -> SimpleNamespace:
+            return SimpleNamespace(track_speeds=np.zeros(2), flippers=np.zeros(4))
+
+    motors = SimpleNamespace(
+        command=lambda now: MotorCommand(0.0, 0.0, None), report=lambda *a: None
+    )
+    state = SimpleNamespace(update=lambda *a: None)
+    ctx = SimpleNamespace(stop=stop, log=logging.getLogger("test.sim.world"))
+    _step_world(ctx, state, FakeWorld(), motors, ticks)  # type: ignore[arg-type]
+    when = np.array([t for t, _ in steps])
+    phase = ((when - ticks._t0) / dt) % 1.0
+    assert np.median(phase) == pytest.approx(WORLD_PHASE, abs=0.1), phase
+    assert np.median(np.diff(when)) == pytest.approx(dt, rel=0.1)
+    # each step integrates the time since the last one (the first: since the loop began)
+    assert np.allclose([s for _, s in steps[1:]], np.diff(when), atol=0.01)

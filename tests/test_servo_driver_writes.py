@@ -1,6 +1,7 @@
-"""The servo driver writes each command to the servos once (on arrival), and its tick writes
-only in a period without one: one write per command, not two (issue 3: the servo bus's
-cycle time; in simulation, sim/joints/command's traffic)."""
+"""The servo driver writes each command to the servos once (on arrival) and publishes the
+state it then reads, and its tick writes only in a period without one: one write per command,
+not two (issue 3: the servo bus's cycle time; in simulation, sim/joints/command's traffic),
+and servo/state in the commands' rhythm (the follower gets it between poses)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import time
 import pytest
 
 from shared.codec import decode, encode
-from shared.messages import ServoCommand, SimJointsCommand
+from shared.messages import ServoCommand, ServoState, SimJointsCommand
 from tests.system_harness import Collector, stack, wait_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime, pytest.mark.xdist_group("realtime")]
@@ -19,6 +20,7 @@ def test_one_servo_write_per_command_and_the_tick_fills_the_gaps() -> None:
     with stack(("router", "sim", "servo_driver")) as st:
         k = st.keys
         writes = Collector(st.session, k.sim_joints_command)
+        states = Collector(st.session, k.servo_state)
         pub = st.session.declare_publisher(k.servo_command, express=True)
         try:
             wait_for(lambda: writes.snapshot(), 5, "the driver's first write")
@@ -37,11 +39,23 @@ def test_one_servo_write_per_command_and_the_tick_fills_the_gaps() -> None:
             rate = len(during) / (t1 - t0 - 0.1)
             print(f"{n} commands in 2 s: {rate:.0f} servo writes per second")
             assert 85 <= rate <= 130, rate  # ~100: one per command (two would be ~200)
+            # a state after each write, at once (the tick's own phase would spread these
+            # delays over its whole period)
+            write_t = [t for t, _ in writes.snapshot() if t0 + 0.1 <= t <= t1]
+            state_t = [t for t, _ in states.snapshot() if t0 + 0.1 <= t <= t1]
+            assert 85 <= len(state_t) / (t1 - t0 - 0.1) <= 130, len(state_t)
+            delays = [min((s - w for w in write_t if w <= s), default=1.0) for s in state_t]
+            soon = sum(d <= 0.002 for d in delays) / len(delays)
+            print(f"servo/state within 2 ms of a write: {100 * soon:.0f} %")
+            assert soon >= 0.8, sorted(delays)[len(delays) // 2]
             # the commands stop: the tick keeps writing, the watchdog's stop among them
             time.sleep(0.5)
             after = [decode(d, SimJointsCommand) for t, d in writes.snapshot() if t > t1 + 0.2]
             assert len(after) >= 20, len(after)
             assert all(c.track_left == 0.0 and c.track_right == 0.0 for c in after)
+            late = [decode(d, ServoState) for t, d in states.snapshot() if t > t1 + 0.2]
+            assert len(late) >= 20 and late[-1].watchdog, len(late)  # the tick's, >= 50 Hz
         finally:
+            states.close()
             writes.close()
             pub.undeclare()

@@ -1,13 +1,17 @@
 """``flipper-servo-driver``: drives the servos (the ``sim`` or the ``dynamixel`` backend).
 
 - Subscribes ``servo/command`` (latest value); every command is clamped
-  (``services.servo_driver.limits``: track speed, flipper range and rate) and sent at once;
-  the ``state_rate`` tick sends again only in a period that had none (the watchdog, the rate
-  limit carrying on), so the servos get one write per command, not two.
+  (``services.servo_driver.limits``: track speed, flipper range and rate) and sent at once,
+  then the servos are read and ``servo/state`` published: one write and one read per
+  command, in the command's rhythm (the follower gets the state while it waits for the next
+  pose, not while it answers one).
+- The ``state_rate`` tick (default 100 Hz) sends, reads and publishes only when no command
+  came for ``TICK_GRACE`` of its periods (the watchdog, the rate limit carrying on), then on
+  every period: ``servo/state`` comes at least at ``state_rate`` whether commands come or not.
 - Watchdog: no command for ``[servo_driver] watchdog`` s (default 0.1) -> the tracks are
   commanded to zero (the flippers hold), and ``servo/state`` says ``watchdog: true``.
-- Publishes ``servo/state`` at ``state_rate`` Hz (default 100) with what the servos measure;
-  ``error`` is set when the backend has no fresh state (e.g. the simulated world is gone).
+- ``servo/state`` carries what the servos measure; ``error`` is set when the backend has no
+  fresh state (e.g. the simulated world is gone).
 """
 
 from __future__ import annotations
@@ -32,6 +36,9 @@ from shared.service import LatestValue, ServiceContext, StartupError, log_limite
 log = logging.getLogger("flipper.servo_driver")
 
 STARTUP_POLL = 0.01  # s between reads while waiting for the first valid joint state
+# tick periods after a command's own state before the tick writes and reads again: a command
+# a little late (the pose stream's jitter) does not meet a tick just before it
+TICK_GRACE = 1.5
 
 
 def state_message(st: BackendState | None, targets: Targets) -> ServoState:
@@ -143,7 +150,6 @@ def _body(ctx: ServiceContext) -> None:
     next_tick = clock.now()
     seen = 0
     fired = False
-    sent_since_tick = False  # a command was sent on arrival since the last tick
     ctx.ready()
     try:
         while not ctx.stop.is_set():
@@ -165,15 +171,16 @@ def _body(ctx: ServiceContext) -> None:
                         ctx.log, "command", logging.WARNING, "servo/command ignored: %s", exc
                     )
                 else:
-                    backend.send(core.targets(now))
-                    sent_since_tick = True
-            if now >= next_tick:
-                targets = core.targets(now)
-                # a command sent on arrival this period already drove the servos: the tick
-                # sends only when none came (the watchdog's stop, the rate limit's next step)
-                if not sent_since_tick or targets.watchdog:
+                    targets = core.targets(now)
                     backend.send(targets)
-                sent_since_tick = False
+                    pub.put(encode(state_message(backend.read(now), targets)))
+                    fired = False
+                    next_tick = now + TICK_GRACE * period
+                    continue
+            if now >= next_tick:
+                # no command for a while: the watchdog's stop, the rate limit's next step
+                targets = core.targets(now)
+                backend.send(targets)
                 if targets.watchdog and not fired:
                     ctx.log.warning(
                         "watchdog: no command for %.0f ms, tracks stopped", 1e3 * sc.watchdog

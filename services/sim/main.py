@@ -7,10 +7,11 @@ Two threads:
   ``sim/joints/state`` (what the motors measure), both made from the world's latest state
   ``FRAME_LEAD`` (2 ms) before each tick and sent on it, so both streams keep the clock's
   period whatever a world step or the clock thread's own work costs;
-- the world, stepped as often (by the real time elapsed, at most ``MAX_STEP`` at once; the
-  physics itself runs in a child process, ``services.sim.world_process.ProcessWorld``, so it
-  never holds the interpreter the clock thread needs): takes
-  the latest ``sim/joints/command`` from the servo driver's ``sim`` backend (none, or none for
+- the world, stepped as often, ``WORLD_PHASE`` of a period after each tick (by the real
+  time elapsed, at most ``MAX_STEP`` at once; the physics itself runs in a child process,
+  ``services.sim.world_process.ProcessWorld``, so it never holds the interpreter the clock
+  thread needs): takes the latest ``sim/joints/command`` from the servo driver's ``sim``
+  backend (none, or none for
   ``[sim] motor_watchdog``, 100 ms: zero track speed, flippers held), integrates the track
   speeds into motion over the terrain, moves the flippers at the motors' speed, and solves the
   robot's own quasi-static rest pose for those flipper angles (``services.sim.world``; never
@@ -60,6 +61,7 @@ log = logging.getLogger("flipper.sim")
 SWITCH_INTERVAL = 0.0001  # s: Python's thread switch interval in the world (default 5 ms)
 MAX_STEP = 0.05  # s: the most world time one step integrates (a slower step lags real time)
 FRAME_LEAD = 0.002  # s: the clock thread makes a tick's messages this long before sending them
+WORLD_PHASE = 0.4  # periods after each tick the world steps (away from the tick's traffic)
 LATE_WARN_PERIODS = 2  # clock periods late: logged (evidence for a pose gap downstream)
 LATE_RESYNC_PERIODS = 5  # clock periods late: the clock re-synchronises (frames skipped)
 LOCKSTEP_WINDOW = 0.1  # s of world time: answers this recent mean the loop is closed
@@ -175,16 +177,17 @@ def _run(ctx: ServiceContext, world: World, robot: RobotModel, source: str, wher
     motors: MotorLink = (
         BusMotors(robot, sc.wire_port) if sc.wire else ZenohMotors(commands, sc.motor_watchdog)
     )
+    ticks = Pacer(1.0 / sc.rate)  # the clock's schedule; the world steps between its ticks
     clock = threading.Thread(
         target=_publish_on_ticks,
-        args=(ctx, state, mocap, pub_mocap, pub_joints, 1.0 / sc.rate, natnet),
+        args=(ctx, state, mocap, pub_mocap, pub_joints, 1.0 / sc.rate, natnet, ticks),
         name="sim-clock",
         daemon=True,
     )
     clock.start()
     ctx.ready()
     try:
-        _step_world(ctx, state, world, motors, 1.0 / sc.rate)
+        _step_world(ctx, state, world, motors, ticks)
     finally:
         ctx.stop.set()
         clock.join(timeout=2.0)
@@ -284,6 +287,14 @@ class Pacer:
         """When the current tick (the k-th) is due (s, monotonic)."""
         return self._t0 + self.k * self.period
 
+    def after(self, t: float, phase: float) -> float:
+        """The first time later than ``t`` (s, monotonic) that is ``phase`` periods (0..1)
+        after a tick of this schedule (whichever tick: read while another thread ticks)."""
+        t0, period = self._t0, self.period
+        j = math.floor((t - t0) / period - phase) + 1
+        due = t0 + (j + phase) * period
+        return due if due > t else due + period  # t on a point itself, up to rounding
+
     def wait_due(self, stop: threading.Event) -> bool:
         """Wait until the current tick is due; False once ``stop`` is set."""
         wait = self.due() - time.monotonic()
@@ -298,14 +309,16 @@ def _publish_on_ticks(
     pub_joints: zenoh.Publisher,
     dt: float,
     natnet: _NatNet | None = None,
+    pacer: Pacer | None = None,
 ) -> None:
     """Every ``dt`` s on the clock: the mocap frame and the joint state, whatever a world step
     costs (the world is stepped on another thread; a slow step delays the world, not the
     streams). Each tick's messages are made ``FRAME_LEAD`` s before it (at most half a
     period; the frame captured then) and sent on it, so their period is the clock's, not
     the clock thread's work. ``[sim] mocap_latency`` holds a frame back by whole ticks: it
-    is sent on the first tick at least that long after its own."""
-    pacer = Pacer(dt)
+    is sent on the first tick at least that long after its own. ``pacer``: the schedule to
+    tick on (None: a new one of period ``dt``), shared with the world's stepping."""
+    pacer = Pacer(dt) if pacer is None else pacer
     lead = min(FRAME_LEAD, 0.5 * dt)
     while not ctx.stop.is_set():
         late = pacer.next(ctx.stop, lead=lead)
@@ -450,22 +463,27 @@ def _step_world(
     state: _Shared,
     world: World,
     motors: MotorLink,
-    dt: float,
+    ticks: Pacer,
 ) -> None:
-    """Step the world every ``dt`` s by the real time elapsed (at most MAX_STEP at once).
-    Under ``[scheduling] realtime_priority`` only the clock thread keeps it (as a mocap
-    system's own hardware would): the physics runs under the normal scheduler."""
+    """Step the world once a period of the clock's schedule ``ticks``, ``WORLD_PHASE`` of a
+    period after each tick, by the real time elapsed (at most MAX_STEP at once); a step that
+    ends past the next one's time skips it. Stepped so, the physics (1-2 ms of a core) runs
+    after the tick's frame has gone down the control path and the command answering it has
+    come back, and never while the next frame is made. Measured (``bench_system.py``): the
+    world's frames' period p99 was 10.4-11.6 ms when the world stepped at whatever phase
+    its thread started in (11.5 ms at the tick itself), 10.3-10.6 ms at 0.4. Under
+    ``[scheduling] realtime_priority`` only the clock thread keeps it (as a mocap system's
+    own hardware would): the physics runs under the normal scheduler."""
     drop_realtime()
     lost = False
     sim_time = 0.0
     last = time.monotonic()
-    next_t = last + dt
+    next_t = ticks.after(last, WORLD_PHASE)
     while not ctx.stop.is_set():
         wait = next_t - time.monotonic()
         if wait > 0 and ctx.stop.wait(wait):
             return
         now = time.monotonic()
-        next_t = max(next_t + dt, now + 0.25 * dt)
         step = min(now - last, MAX_STEP)
         if now - last > MAX_STEP:
             log_limited(
@@ -488,6 +506,7 @@ def _step_world(
         js = world.joint_state()
         motors.report(js.track_speeds, js.flippers)
         state.update(world, sim_time, lost)
+        next_t = ticks.after(max(next_t, time.monotonic()), WORLD_PHASE)
 
 
 def _args(p: argparse.ArgumentParser) -> None:
