@@ -12,7 +12,7 @@ Starts every service (all-in-one simulation, flat map) on a free port, then:
 3. the safety deadlines: ``follower/stop`` to a zero track command at the motors, and the
    tracker bridge killed to a zero command (target 100 ms), measured as the tests do.
 
-Usage: python benchmarks/bench_system.py [--queries 20]
+Usage: python benchmarks/bench_system.py [--queries 20] [--realtime-priority N] [--cpus 1/0]
 """
 
 from __future__ import annotations
@@ -93,10 +93,23 @@ def main() -> int:
         help="[scheduling] realtime_priority of the control path, and of this observer's"
         " threads (0: the normal scheduler)",
     )
+    ap.add_argument(
+        "--cpus",
+        metavar="CONTROL/BACKGROUND",
+        help="[scheduling] control_cpus and background_cpus, as comma-separated CPU lists,"
+        " e.g. 1/0 (default: the services run on any CPU)",
+    )
     args = ap.parse_args()
     sections = dict(SECTIONS)
+    scheduling: dict[str, object] = {}
     if args.realtime_priority:
-        sections["scheduling"] = {"realtime_priority": args.realtime_priority}
+        scheduling["realtime_priority"] = args.realtime_priority
+    if args.cpus:
+        control, _, background = args.cpus.partition("/")
+        scheduling["control_cpus"] = [int(c) for c in control.split(",") if c]
+        scheduling["background_cpus"] = [int(c) for c in background.split(",") if c]
+    if scheduling:
+        sections["scheduling"] = scheduling
     with stack(sections=sections) as st:
         if args.realtime_priority:
             # the observer measures receive times: its threads (Zenoh's among them) at the

@@ -399,6 +399,24 @@ class SchedulingSettings(_Section):
         " simulated world: its mocap clock only, not its physics)",
     )
 
+    control_cpus: tuple[int, ...] = Field(
+        (),
+        description="CPUs the realtime_services run on (empty: any), e.g. [1] on a 2-core"
+        " computer; their background threads go to background_cpus",
+    )
+    background_cpus: tuple[int, ...] = Field(
+        (),
+        description="CPUs of the other services and of the background threads (query"
+        " workers, the follower's map watch, the simulated world's physics; empty: any)",
+    )
+
+    @field_validator("control_cpus", "background_cpus")
+    @classmethod
+    def _cpus(cls, v: tuple[int, ...]) -> tuple[int, ...]:
+        if any(c < 0 for c in v) or len(set(v)) != len(v):
+            raise ValueError(f"CPUs must be distinct numbers >= 0, got {list(v)}")
+        return v
+
     @field_validator("realtime_services")
     @classmethod
     def _known(cls, v: tuple[str, ...]) -> tuple[str, ...]:

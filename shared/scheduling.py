@@ -14,13 +14,36 @@ still leaves a looping process's core to the others now and then.
 Taking the priority needs root, ``CAP_SYS_NICE`` or an ``rtprio`` limit (``ulimit -r``);
 without it the service refuses to start, saying so: a robot configured for real-time
 scheduling does not silently run without it.
+
+With ``[scheduling] control_cpus`` (and ``background_cpus``) the same services run on CPUs of
+their own, the rest on others (:func:`pin`, before the session opens; the threads started
+later inherit it); the background threads, which call :func:`to_background` when they start,
+go to the background CPUs too. Any user may do this (no privilege), and it helps on its own:
+a pose then never waits for a core the world's physics, a plan or a map check holds, nor
+meets a cold cache on another core. A CPU this process may not use is refused at start.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterable
 
-__all__ = ["SchedulingError", "drop_realtime", "is_realtime", "policy_of", "take_realtime"]
+__all__ = [
+    "SchedulingError",
+    "background_cpus",
+    "drop_realtime",
+    "is_realtime",
+    "pin",
+    "policy_of",
+    "take_realtime",
+    "to_background",
+]
+
+_background: frozenset[int] = frozenset()  # CPUs of to_background's threads (empty: any)
+# the CPUs this process could run on before anything pinned it (a pinned thread's own
+# affinity no longer shows the others)
+_ALLOWED = frozenset(os.sched_getaffinity(0))
 
 
 class SchedulingError(RuntimeError):
@@ -57,3 +80,45 @@ def drop_realtime() -> None:
     """The calling thread back to the normal scheduler (nothing when it is not real-time)."""
     if is_realtime():
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def _usable(what: str, cpus: Iterable[int]) -> frozenset[int]:
+    """``cpus`` as a set, each one this process may run on; SchedulingError names the others."""
+    want = frozenset(cpus)
+    allowed = _ALLOWED
+    missing = sorted(want - allowed)
+    if missing:
+        raise SchedulingError(
+            f"[scheduling] {what} {sorted(want)}: CPU {', '.join(map(str, missing))} is not one"
+            f" this process may run on ({', '.join(map(str, sorted(allowed)))})"
+        )
+    return want
+
+
+def pin(cpus: Iterable[int], background: Iterable[int] = (), what: str = "control_cpus") -> None:
+    """This process's threads (those already running too, such as a BLAS library's), and the
+    threads and processes it starts later (they inherit it), to ``cpus`` (empty: unchanged;
+    ``what``: the setting they come from, for errors); the
+    threads that call :func:`to_background` to ``background`` (empty: unchanged). Raises
+    SchedulingError, changing nothing, when a CPU is not one this process may run on."""
+    global _background
+    control = _usable(what, cpus)
+    back = _usable("background_cpus", background)
+    if control:
+        for tid in os.listdir("/proc/self/task"):
+            with contextlib.suppress(ProcessLookupError):  # the thread ended meanwhile
+                os.sched_setaffinity(int(tid), control)
+    _background = back
+
+
+def background_cpus() -> frozenset[int]:
+    """The CPUs :func:`to_background` moves a thread to (empty: it leaves them)."""
+    return _background
+
+
+def to_background() -> None:
+    """The calling thread to background work: the normal scheduler (:func:`drop_realtime`)
+    and, when :func:`pin` set them, the background CPUs."""
+    drop_realtime()
+    if _background:
+        os.sched_setaffinity(0, _background)

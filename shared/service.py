@@ -22,6 +22,7 @@ import argparse
 import gc
 import json
 import logging
+import os
 import signal
 import threading
 import time
@@ -43,7 +44,7 @@ from shared.deployment import (
     load_deployment,
 )
 from shared.keys import Keys
-from shared.scheduling import SchedulingError, drop_realtime, take_realtime
+from shared.scheduling import SchedulingError, background_cpus, pin, take_realtime, to_background
 from shared.security import security_settings
 
 __all__ = [
@@ -349,6 +350,21 @@ def run_service(
             log.error("%s", exc)
             return EXIT_RUNTIME
         log.info("SCHED_FIFO priority %d", sched.realtime_priority)
+    if sched.control_cpus or sched.background_cpus:
+        control = name in sched.realtime_services
+        try:
+            if control:
+                pin(sched.control_cpus, sched.background_cpus)
+            else:
+                pin(sched.background_cpus, sched.background_cpus, what="background_cpus")
+        except SchedulingError as exc:
+            log.error("%s", exc)
+            return EXIT_CONFIG
+        log.info(
+            "on CPUs %s, background threads on %s",
+            ", ".join(map(str, sorted(os.sched_getaffinity(0)))),
+            ", ".join(map(str, sorted(background_cpus()))) or "any",
+        )
     stop = threading.Event()
 
     def _on_signal(signum: int, _frame: object) -> None:
@@ -630,7 +646,7 @@ class QueryServer:
             self._reply_err(query, self._busy())
 
     def _work(self) -> None:
-        drop_realtime()  # answering a query is background work, whatever the service's policy
+        to_background()  # answering a query is background work, whatever the service's policy
         while True:
             query = self._q.get()
             if query is None:

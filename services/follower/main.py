@@ -74,7 +74,7 @@ from shared.messages import (
 from shared.plan_io import PlanFileError, validate_plan
 from shared.planner_config import PlannerConfig
 from shared.robot import RobotFileError, RobotModel, load_robot, robot_from_dict
-from shared.scheduling import drop_realtime
+from shared.scheduling import to_background
 from shared.service import (
     LatestValue,
     QueryServer,
@@ -317,7 +317,7 @@ class Follower:
         rest of the run's path (``path_watch.first_blocked``); a blocked path is handed to the
         loop (which stops the run at once) and, with ``replan_on_block``, a new plan from the
         configuration just passed is asked for and started like an operator's execute."""
-        drop_realtime()  # a path check may take long: never at the control loop's priority
+        to_background()  # a path check may take long: never at the control loop's priority
         seen = 0
         checked: tuple[str, int] | None = None  # (run id, map count) of the last check
         while not self.ctx.stop.is_set():

@@ -53,7 +53,7 @@ from shared.maps import load_map
 from shared.messages import Pose, SimClockTick, SimJointsState
 from shared.pose import matrix_from_quaternion, quaternion_from_matrix
 from shared.robot import RobotModel, load_robot
-from shared.scheduling import drop_realtime
+from shared.scheduling import to_background
 from shared.service import LatestValue, ServiceContext, log_limited, main_of
 
 log = logging.getLogger("flipper.sim")
@@ -388,7 +388,7 @@ def _run_on_sim_time(
     (a slow world step, a host stall) delays the world and its clock together, and once it
     is more than ``LATE_RESYNC_PERIODS`` steps behind its pace the pace starts again from
     now instead of racing to catch up."""
-    drop_realtime()  # on the world's own clock nothing needs a real-time priority
+    to_background()  # on the world's own clock nothing needs a real-time priority
     clock = ctx.clock
     assert isinstance(clock, ManualClock), "the world sets its own clock"
     pub_clock, pub_mocap, pub_joints = pubs
@@ -474,7 +474,7 @@ def _step_world(
     its thread started in (11.5 ms at the tick itself), 10.3-10.6 ms at 0.4. Under
     ``[scheduling] realtime_priority`` only the clock thread keeps it (as a mocap system's
     own hardware would): the physics runs under the normal scheduler."""
-    drop_realtime()
+    to_background()
     lost = False
     sim_time = 0.0
     last = time.monotonic()
