@@ -229,7 +229,13 @@ class ServoDriverConfig(_Section):
     )
     torque_off_on_exit: bool = Field(False, description="dynamixel: torque off at shutdown")
     watchdog: float = Field(0.1, gt=0, description="s without a command: tracks stop")
-    state_rate: float = Field(100.0, ge=50, description="Hz of servo/state")
+    state_rate: float = Field(
+        100.0,
+        ge=50,
+        description="Hz of the driver's own tick, which runs a servo cycle (write, read,"
+        " servo/state) when no command came; with commands one cycle per command, at most"
+        " 2 x state_rate",
+    )
     joint_state_timeout: float = Field(0.1, gt=0, description="s without sim joint state: error")
     startup_state_timeout: float = Field(
         30.0,
@@ -416,6 +422,21 @@ class SchedulingSettings(_Section):
         if any(c < 0 for c in v) or len(set(v)) != len(v):
             raise ValueError(f"CPUs must be distinct numbers >= 0, got {list(v)}")
         return v
+
+    @model_validator(mode="after")
+    def _cpus_apart(self) -> SchedulingSettings:
+        control, background = set(self.control_cpus), set(self.background_cpus)
+        if bool(control) != bool(background):
+            raise ValueError(
+                "control_cpus and background_cpus go together (set both, or neither): the"
+                " control path is apart only when everything else runs elsewhere"
+            )
+        if control & background:
+            raise ValueError(
+                f"control_cpus and background_cpus share CPU"
+                f" {', '.join(map(str, sorted(control & background)))}"
+            )
+        return self
 
     @field_validator("realtime_services")
     @classmethod

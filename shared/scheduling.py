@@ -7,7 +7,7 @@ Zenoh session opens, so the session's own threads inherit it: a pose then preemp
 simulated world's physics, a planner's search or any other normal process on its way from
 the tracker to the servos. Their background threads (query workers, the follower's map
 watch, the simulated world's physics) go back to the normal scheduler
-(:func:`drop_realtime`), so a long plan check never holds a core at real-time priority. The
+(:func:`to_background`), so a long plan check never holds a core at real-time priority. The
 kernel's real-time throttling (``/proc/sys/kernel/sched_rt_runtime_us``, 95 % by default)
 still leaves a looping process's core to the others now and then.
 
@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 
 __all__ = [
     "SchedulingError",
@@ -36,6 +36,7 @@ __all__ = [
     "is_realtime",
     "pin",
     "policy_of",
+    "spawning_background",
     "take_realtime",
     "to_background",
 ]
@@ -114,6 +115,22 @@ def pin(cpus: Iterable[int], background: Iterable[int] = (), what: str = "contro
 def background_cpus() -> frozenset[int]:
     """The CPUs :func:`to_background` moves a thread to (empty: it leaves them)."""
     return _background
+
+
+@contextlib.contextmanager
+def spawning_background() -> Iterator[None]:
+    """While in it, the calling thread is background work (:func:`to_background`), so that a
+    process it starts inherits that from its first instruction (its imports' threads too,
+    such as a BLAS library's); then the thread's own policy and CPUs again."""
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    cpus = os.sched_getaffinity(0)
+    to_background()
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, cpus)
+        if policy_of() != policy & ~os.SCHED_RESET_ON_FORK:
+            os.sched_setscheduler(0, policy, param)
 
 
 def to_background() -> None:

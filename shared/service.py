@@ -638,6 +638,7 @@ class QueryServer:
             self._q.put_nowait(query)
 
     def _reject(self) -> None:
+        to_background()
         while True:
             query = self._rejects.get()
             if query is None:

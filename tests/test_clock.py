@@ -7,6 +7,7 @@ import math
 import threading
 import time
 from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -267,34 +268,65 @@ def test_the_pacer_gives_the_first_phase_point_after_a_time(seed: int) -> None:
 def test_the_world_steps_between_the_clock_s_ticks() -> None:
     """``_step_world`` steps once a period of the clock's schedule, ``WORLD_PHASE`` of a
     period after its ticks (away from the frames' traffic), by the real time elapsed."""
-    from services.sim.main import WORLD_PHASE, Pacer, _step_world
-    from services.sim.motors import MotorCommand
+    from services.sim.main import MAX_STEP, WORLD_PHASE
 
     dt = 0.04
+    ticks, nows, steps = _step_the_fake_world(dt, 12)
+    phase = ((nows - ticks._t0) / dt) % 1.0
+    assert np.median(phase) == pytest.approx(WORLD_PHASE, abs=0.1), phase
+    assert np.median(np.diff(nows)) == pytest.approx(dt, rel=0.1)
+    # each step integrates the time since the last one (the first: since the loop began)
+    assert np.array_equal(steps[1:], np.minimum(np.diff(nows), MAX_STEP))
+
+
+def _step_the_fake_world(
+    dt: float, n: int, slow: dict[int, float] | None = None
+) -> tuple[Any, np.ndarray, np.ndarray]:
+    """``_step_world`` on a fake world for ``n`` steps of the clock's schedule of period
+    ``dt``; step i takes ``slow[i]`` s. Returns the schedule, the times the loop stepped at
+    (n,) and the world time of each step (n,)."""
+    from services.sim.main import Pacer, _step_world
+    from services.sim.motors import MotorCommand
+
     ticks = Pacer(dt)
-    steps: list[tuple[float, float]] = []  # (when, how much world time)
+    nows: list[float] = []
+    steps: list[float] = []
     stop = threading.Event()
 
     class FakeWorld:
         flippers = np.zeros(4)
 
         def step(self, step: float, *_: object) -> None:
-            steps.append((time.monotonic(), step))
-            if len(steps) >= 12:
+            steps.append(step)
+            time.sleep((slow or {}).get(len(steps) - 1, 0.0))
+            if len(steps) >= n:
                 stop.set()
 
         def joint_state(self) -> SimpleNamespace:
             return SimpleNamespace(track_speeds=np.zeros(2), flippers=np.zeros(4))
 
-    motors = SimpleNamespace(
-        command=lambda now: MotorCommand(0.0, 0.0, None), report=lambda *a: None
-    )
+    def command(now: float) -> MotorCommand:
+        nows.append(now)
+        return MotorCommand(0.0, 0.0, None)
+
+    motors = SimpleNamespace(command=command, report=lambda *a: None)
     state = SimpleNamespace(update=lambda *a: None)
     ctx = SimpleNamespace(stop=stop, log=logging.getLogger("test.sim.world"))
     _step_world(ctx, state, FakeWorld(), motors, ticks)  # type: ignore[arg-type]
-    when = np.array([t for t, _ in steps])
-    phase = ((when - ticks._t0) / dt) % 1.0
-    assert np.median(phase) == pytest.approx(WORLD_PHASE, abs=0.1), phase
-    assert np.median(np.diff(when)) == pytest.approx(dt, rel=0.1)
-    # each step integrates the time since the last one (the first: since the loop began)
-    assert np.allclose([s for _, s in steps[1:]], np.diff(when), atol=0.01)
+    return ticks, np.array(nows), np.array(steps)
+
+
+def test_a_step_just_late_for_the_next_one_runs_it_at_once() -> None:
+    """A step that ends a little past the next one's time (at most ``STEP_CATCH_UP`` of a
+    period) is followed at once; one that ends later waits for the phase again."""
+    from services.sim.main import STEP_CATCH_UP, WORLD_PHASE
+
+    dt = 0.05
+    # step 2 ends 0.1 period past step 3's time; step 5 ends 0.6 period past step 6's
+    ticks, nows, _ = _step_the_fake_world(dt, 9, {2: 1.1 * dt, 5: 1.6 * dt})
+    assert STEP_CATCH_UP > 0.15
+    assert nows[3] - nows[2] < 1.1 * dt + 0.15 * dt  # at once, not at the phase 0.9 dt on
+    gap = (nows[6] - nows[5]) / dt  # skipped to the phase point after the step's end
+    assert 1.6 < gap < 2.1, gap
+    phase = ((nows[6:] - ticks._t0) / dt) % 1.0
+    assert np.allclose(phase, WORLD_PHASE, atol=0.1), phase

@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from typing import Any
 
 import pytest
 
@@ -69,7 +70,19 @@ def test_the_cpu_settings_are_validated() -> None:
     assert load_deployment(None).scheduling.control_cpus == ()  # by default: any CPU
     for bad in ([-1], [0, 0]):
         with pytest.raises(DeploymentError, match="distinct numbers"):
-            load_deployment(None, overrides={"scheduling.background_cpus": bad})
+            load_deployment(
+                None,
+                overrides={"scheduling.background_cpus": bad, "scheduling.control_cpus": [5]},
+            )
+    with pytest.raises(DeploymentError, match="go together"):
+        load_deployment(None, overrides={"scheduling.control_cpus": [1]})
+    with pytest.raises(DeploymentError, match="go together"):
+        load_deployment(None, overrides={"scheduling.background_cpus": [0]})
+    with pytest.raises(DeploymentError, match="share CPU 1"):
+        load_deployment(
+            None,
+            overrides={"scheduling.control_cpus": [1], "scheduling.background_cpus": [0, 1]},
+        )
 
 
 def test_a_service_refuses_a_cpu_it_may_not_use() -> None:
@@ -79,7 +92,11 @@ import sys
 from services.tracker_bridge.main import main
 sys.exit(main(["--connect", "tcp/127.0.0.1:9"]))
 """
-    r = _in_child(code, FLIPPER_SCHEDULING__CONTROL_CPUS=f"[{NOT_A_CPU}]")
+    r = _in_child(
+        code,
+        FLIPPER_SCHEDULING__CONTROL_CPUS=f"[{NOT_A_CPU}]",
+        FLIPPER_SCHEDULING__BACKGROUND_CPUS=f"[{BACKGROUND}]",
+    )
     assert r.returncode == 2, (r.returncode, r.stderr)
     assert f"control_cpus [{NOT_A_CPU}]: CPU {NOT_A_CPU} is not one" in r.stderr
 
@@ -109,6 +126,7 @@ def test_the_control_path_runs_on_its_own_cpus() -> None:
         run_end,
         stack,
         start_run,
+        wait_for,
     )
 
     control, background = frozenset([CONTROL]), frozenset([BACKGROUND])
@@ -118,26 +136,34 @@ def test_the_control_path_runs_on_its_own_cpus() -> None:
         "scheduling": {"control_cpus": [CONTROL], "background_cpus": [BACKGROUND]},
     }
 
+    def placed(st: Any) -> bool:
+        """Every thread where it belongs (background threads move once they start)."""
+        for name in ("mapper", "planner"):  # every thread on the background CPUs
+            if set(_affinities(st.child(name).pid).values()) != {background}:
+                return False
+        for name in ("router", "tracker_bridge", "servo_driver"):
+            pid = st.child(name).pid
+            if _affinities(pid)[pid] != control:
+                return False
+        # the follower's loop (its main thread) on the control CPUs; its query workers and
+        # map watch apart
+        pid = st.child("follower").pid
+        got = _affinities(pid)
+        if got[pid] != control or set(got.values()) != {control, background}:
+            return False
+        # the world is stepped by the sim's main thread; its clock and Zenoh's threads stay
+        pid = st.child("sim").pid
+        got = _affinities(pid)
+        if got[pid] != background or set(got.values()) != {control, background}:
+            return False
+        # the world's physics process (and multiprocessing's resource tracker): every thread
+        world = _children(pid)
+        return bool(world) and all(set(_affinities(c).values()) == {background} for c in world)
+
     @rerun_if_host_froze
     def run() -> None:
         with stack(sections=sections) as st:
-            for name in ("mapper", "planner"):  # every thread on the background CPUs
-                assert set(_affinities(st.child(name).pid).values()) == {background}, name
-            for name in ("router", "tracker_bridge", "servo_driver"):
-                pid = st.child(name).pid
-                assert _affinities(pid)[pid] == control, name
-            # the follower's loop (its main thread) and the world's mocap clock on the
-            # control CPUs; the query workers, the map watch, the world's stepping apart
-            follower = _affinities(st.child("follower").pid)
-            assert follower[st.child("follower").pid] == control
-            assert set(follower.values()) == {control, background}, follower
-            sim = st.child("sim").pid
-            # the world is stepped by the main thread; the clock and Zenoh's threads stay
-            assert _affinities(sim)[sim] == background
-            assert set(_affinities(sim).values()) == {control, background}
-            # the world's physics process (and multiprocessing's resource tracker)
-            world = _children(st.child("sim").pid)
-            assert world and any(set(_affinities(c).values()) == {background} for c in world)
+            wait_for(lambda: placed(st), 10, "every thread on its CPUs")
             status = Collector(st.session, st.keys.follower_status)
             try:
                 run_id = start_run(st.session, st.keys, status, ahead=0.3, host=st.host)

@@ -13,9 +13,10 @@ The bus cycle
        Goal Position (116) -- the latest targets, every cycle, so a lost write is repeated;
     3. one GroupSyncRead of addresses 126..135 (Present Current, Velocity, Position) of all six.
 
-    The driver core calls ``send`` on every command and at each state tick, and ``read(now)``
-    once per tick (100 Hz): one bus cycle per tick, a command reaches the servos at the next
-    tick (<= 10 ms later), and the write and the read of a tick are back to back. On a pty a
+    The driver calls ``send`` then ``read(now)`` on every command (at most twice its
+    ``state_rate``, faster commands merged) and at its tick when no command comes: one bus
+    cycle per command, which reaches the servos at once, and the write and the read of a
+    cycle back to back. On a pty a
     cycle takes ~0.5 ms; on the robot (4 Mbit/s, FTDI latency timer 1 ms, Return Delay Time
     250 = 0.5 ms per status packet) a few ms, within the 10 ms budget.
 

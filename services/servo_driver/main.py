@@ -2,12 +2,16 @@
 
 - Subscribes ``servo/command`` (latest value); every command is clamped
   (``services.servo_driver.limits``: track speed, flipper range and rate) and sent at once,
-  then the servos are read and ``servo/state`` published: one write and one read per
-  command, in the command's rhythm (the follower gets the state while it waits for the next
-  pose, not while it answers one).
-- The ``state_rate`` tick (default 100 Hz) sends, reads and publishes only when no command
-  came for ``TICK_GRACE`` of its periods (the watchdog, the rate limit carrying on), then on
-  every period: ``servo/state`` comes at least at ``state_rate`` whether commands come or not.
+  then the servos are read and ``servo/state`` published (one cycle: for the ``dynamixel``
+  backend one bus cycle, write then read): one cycle per command, in the command's rhythm
+  (the follower gets the state while it waits for the next pose, not while it answers one).
+  Cycles are at least ``MIN_CYCLE_GAP`` tick periods apart (5 ms by default): commands
+  faster than that (a 240-360 Hz motion capture) are merged, the latest one sent when the
+  gap has passed, so the bus is never asked for more than twice ``state_rate`` cycles.
+- The ``state_rate`` tick (default 100 Hz) runs a cycle only when no command came for
+  ``TICK_GRACE`` of its periods, at most ``MAX_STATE_GAP`` (the watchdog, the rate limit
+  carrying on), then on every period: ``servo/state`` comes at least every
+  ``MAX_STATE_GAP`` (50 Hz, the wire contract) whether commands come or not.
 - Watchdog: no command for ``[servo_driver] watchdog`` s (default 0.1) -> the tracks are
   commanded to zero (the flippers hold), and ``servo/state`` says ``watchdog: true``.
 - ``servo/state`` carries what the servos measure; ``error`` is set when the backend has no
@@ -18,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import time
 from typing import Any
@@ -36,9 +41,11 @@ from shared.service import LatestValue, ServiceContext, StartupError, log_limite
 log = logging.getLogger("flipper.servo_driver")
 
 STARTUP_POLL = 0.01  # s between reads while waiting for the first valid joint state
-# tick periods after a command's own state before the tick writes and reads again: a command
-# a little late (the pose stream's jitter) does not meet a tick just before it
+# tick periods after a command's own cycle before the tick runs one: a command a little late
+# (the pose stream's jitter) does not meet a tick just before it
 TICK_GRACE = 1.5
+MAX_STATE_GAP = 0.02  # s: the longest the tick waits after a command's cycle (50 Hz)
+MIN_CYCLE_GAP = 0.5  # tick periods: the shortest time between two cycles (commands merged)
 
 
 def state_message(st: BackendState | None, targets: Targets) -> ServoState:
@@ -150,10 +157,23 @@ def _body(ctx: ServiceContext) -> None:
     next_tick = clock.now()
     seen = 0
     fired = False
+    pending = False  # a command not yet sent (it came within MIN_CYCLE_GAP of the last cycle)
+    last_cycle = -math.inf
+
+    def cycle(now: float) -> Targets:
+        """Send the targets now, read the servos, publish what they measure."""
+        nonlocal last_cycle
+        targets = core.targets(now)
+        backend.send(targets)
+        pub.put(encode(state_message(backend.read(now), targets)))
+        last_cycle = now
+        return targets
+
     ctx.ready()
     try:
         while not ctx.stop.is_set():
-            item = commands.wait_newer(seen, timeout=max(0.0, next_tick - clock.now()))
+            due = min(next_tick, last_cycle + MIN_CYCLE_GAP * period) if pending else next_tick
+            item = commands.wait_newer(seen, timeout=max(0.0, due - clock.now()))
             now = clock.now()
             if item is not None:
                 seen = item.count
@@ -171,22 +191,21 @@ def _body(ctx: ServiceContext) -> None:
                         ctx.log, "command", logging.WARNING, "servo/command ignored: %s", exc
                     )
                 else:
-                    targets = core.targets(now)
-                    backend.send(targets)
-                    pub.put(encode(state_message(backend.read(now), targets)))
-                    fired = False
-                    next_tick = now + TICK_GRACE * period
-                    continue
+                    pending = True
+            if pending and now - last_cycle >= MIN_CYCLE_GAP * period:
+                cycle(now)
+                pending = fired = False
+                next_tick = now + min(TICK_GRACE * period, MAX_STATE_GAP)
+                continue
             if now >= next_tick:
                 # no command for a while: the watchdog's stop, the rate limit's next step
-                targets = core.targets(now)
-                backend.send(targets)
+                targets = cycle(now)
+                pending = False  # a merged command went with it
                 if targets.watchdog and not fired:
                     ctx.log.warning(
                         "watchdog: no command for %.0f ms, tracks stopped", 1e3 * sc.watchdog
                     )
                 fired = targets.watchdog
-                pub.put(encode(state_message(backend.read(now), targets)))
                 next_tick += period
                 if next_tick < now:
                     next_tick = now + period

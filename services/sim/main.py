@@ -62,6 +62,7 @@ SWITCH_INTERVAL = 0.0001  # s: Python's thread switch interval in the world (def
 MAX_STEP = 0.05  # s: the most world time one step integrates (a slower step lags real time)
 FRAME_LEAD = 0.002  # s: the clock thread makes a tick's messages this long before sending them
 WORLD_PHASE = 0.4  # periods after each tick the world steps (away from the tick's traffic)
+STEP_CATCH_UP = 0.3  # periods: a step that ended this little past the next one's time runs it
 LATE_WARN_PERIODS = 2  # clock periods late: logged (evidence for a pose gap downstream)
 LATE_RESYNC_PERIODS = 5  # clock periods late: the clock re-synchronises (frames skipped)
 LOCKSTEP_WINDOW = 0.1  # s of world time: answers this recent mean the loop is closed
@@ -467,7 +468,8 @@ def _step_world(
 ) -> None:
     """Step the world once a period of the clock's schedule ``ticks``, ``WORLD_PHASE`` of a
     period after each tick, by the real time elapsed (at most MAX_STEP at once); a step that
-    ends past the next one's time skips it. Stepped so, the physics (1-2 ms of a core) runs
+    ends past the next one's time runs it at once when it is at most ``STEP_CATCH_UP`` of a
+    period late, and skips it otherwise. Stepped so, the physics (1-2 ms of a core) runs
     after the tick's frame has gone down the control path and the command answering it has
     come back, and never while the next frame is made. Measured (``bench_system.py``): the
     world's frames' period p99 was 10.4-11.6 ms when the world stepped at whatever phase
@@ -506,7 +508,9 @@ def _step_world(
         js = world.joint_state()
         motors.report(js.track_speeds, js.flippers)
         state.update(world, sim_time, lost)
-        next_t = ticks.after(max(next_t, time.monotonic()), WORLD_PHASE)
+        next_t = ticks.after(next_t, WORLD_PHASE)
+        if time.monotonic() - next_t > STEP_CATCH_UP * ticks.period:
+            next_t = ticks.after(time.monotonic(), WORLD_PHASE)
 
 
 def _args(p: argparse.ArgumentParser) -> None:

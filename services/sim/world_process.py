@@ -27,7 +27,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import multiprocessing
-import os
 import signal
 import traceback
 from dataclasses import dataclass
@@ -43,7 +42,7 @@ from shared.elevation import ElevationMap
 from shared.inflation import inflate_map
 from shared.maps import load_map
 from shared.robot import RobotModel, load_robot
-from shared.scheduling import background_cpus, drop_realtime
+from shared.scheduling import drop_realtime, spawning_background
 from shared.service import setup_logging
 
 log = logging.getLogger("flipper.sim")
@@ -104,14 +103,12 @@ def _snapshot(world: World) -> _Snapshot:
     )
 
 
-def _serve(conn: Connection, sc: SimConfig, log_level: int, cpus: frozenset[int]) -> None:
+def _serve(conn: Connection, sc: SimConfig, log_level: int) -> None:
     """The child: build the world, then answer step requests until told to stop or the
-    parent goes away; on ``cpus`` (empty: wherever the parent runs)."""
+    parent goes away."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    drop_realtime()  # inherited from a real-time parent: physics is not the control path
-    if cpus:  # nor on its CPUs: the parent's background CPUs (it checked them)
-        os.sched_setaffinity(0, cpus)
+    drop_realtime()  # ProcessWorld starts it as background work already; so it stays
     setup_logging(logging.getLevelName(log_level))
     try:
         robot = load_robot(sc.robot)
@@ -148,11 +145,14 @@ class ProcessWorld:
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(
             target=_serve,
-            args=(child, sc, logging.getLogger().getEffectiveLevel(), background_cpus()),
+            args=(child, sc, logging.getLogger().getEffectiveLevel()),
             name="flipper-sim-world",
             daemon=True,
         )
-        self._proc.start()
+        # the physics is not the control path: the child starts at the normal policy, on the
+        # background CPUs ([scheduling]), and so do the threads its imports start
+        with spawning_background():
+            self._proc.start()
         child.close()
         try:
             if not self._conn.poll(start_timeout):
