@@ -82,6 +82,21 @@ def _execute(st, status: Collector, length: float) -> str:  # type: ignore[no-un
     return run_id
 
 
+def _cpus(text: str) -> tuple[list[int], list[int]]:
+    """``--cpus 1/0`` (CONTROL/BACKGROUND, each a comma-separated list of CPUs)."""
+    control, slash, background = text.partition("/")
+    try:
+        pair = (
+            [int(c) for c in control.split(",") if c],
+            [int(c) for c in background.split(",") if c],
+        )
+    except ValueError:
+        pair = ([], [])
+    if not slash or not all(pair):
+        raise argparse.ArgumentTypeError(f"{text!r}: CONTROL/BACKGROUND CPU lists, e.g. 1/0")
+    return pair
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--queries", type=int, default=20)
@@ -95,6 +110,7 @@ def main() -> int:
     )
     ap.add_argument(
         "--cpus",
+        type=_cpus,
         metavar="CONTROL/BACKGROUND",
         help="[scheduling] control_cpus and background_cpus, as comma-separated CPU lists,"
         " e.g. 1/0 (default: the services run on any CPU)",
@@ -105,9 +121,7 @@ def main() -> int:
     if args.realtime_priority:
         scheduling["realtime_priority"] = args.realtime_priority
     if args.cpus:
-        control, _, background = args.cpus.partition("/")
-        scheduling["control_cpus"] = [int(c) for c in control.split(",") if c]
-        scheduling["background_cpus"] = [int(c) for c in background.split(",") if c]
+        scheduling["control_cpus"], scheduling["background_cpus"] = args.cpus
     if scheduling:
         sections["scheduling"] = scheduling
     with stack(sections=sections) as st:
