@@ -173,3 +173,18 @@ def test_the_control_path_runs_on_its_own_cpus() -> None:
                 status.close()
 
     run()
+
+
+def test_a_process_spawned_as_background_work_starts_there_and_the_thread_comes_back() -> None:
+    code = f"""
+import os, subprocess, sys
+from shared.scheduling import pin, spawning_background
+pin([{CONTROL}], [{BACKGROUND}])
+probe = "import os; print(sorted(os.sched_getaffinity(0)))"
+with spawning_background():
+    child = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
+print(child.stdout.strip(), sorted(os.sched_getaffinity(0)))
+"""
+    r = _in_child(code)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == [f"[{BACKGROUND}]", f"[{CONTROL}]"], r.stdout

@@ -109,3 +109,19 @@ def test_drop_is_harmless_on_a_normal_thread() -> None:
     t.join()
     assert result == [False]
     assert issubclass(SchedulingError, RuntimeError)
+
+
+def test_spawned_background_work_runs_normally_and_the_thread_keeps_its_priority() -> None:
+    code = """
+import os, subprocess, sys
+from shared.scheduling import is_realtime, spawning_background, take_realtime
+take_realtime(5)
+with spawning_background():
+    inside = is_realtime()
+    child = subprocess.run([sys.executable, "-c", "import os; print(os.sched_getscheduler(0))"],
+                           capture_output=True, text=True).stdout.strip()
+print(inside, child == str(os.SCHED_OTHER), is_realtime(), os.sched_getparam(0).sched_priority)
+"""
+    r = _in_child(code)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["False", "True", "True", "5"], r.stdout
