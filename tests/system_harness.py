@@ -304,3 +304,16 @@ def run_end(status: Collector, run_id: str, timeout: float) -> FollowerStatus:
         return None
 
     return wait_for(end, timeout, f"run {run_id} to end")
+
+
+def short_run_done(st: Stack, ahead: float = 0.3, timeout: float = 60.0) -> str:
+    """A run ``ahead`` m straight on from where the robot is, followed to its end, which must
+    be ``done`` (HostFreezeError when it stopped on a timeout after a host stall); its id."""
+    status = Collector(st.session, st.keys.follower_status)
+    try:
+        run_id = start_run(st.session, st.keys, status, ahead=ahead, host=st.host)
+        run_end(status, run_id, timeout)
+        assert_run_done(st, status.snapshot(), run_id)
+        return run_id
+    finally:
+        status.close()

@@ -119,15 +119,7 @@ def _children(pid: int) -> list[int]:
 @pytest.mark.xdist_group("realtime")
 @pytest.mark.skipif(len(CPUS) < 2, reason="needs two CPUs to tell control from background")
 def test_the_control_path_runs_on_its_own_cpus() -> None:
-    from tests.system_harness import (
-        Collector,
-        assert_run_done,
-        rerun_if_host_froze,
-        run_end,
-        stack,
-        start_run,
-        wait_for,
-    )
+    from tests.system_harness import rerun_if_host_froze, short_run_done, stack, wait_for
 
     control, background = frozenset([CONTROL]), frozenset([BACKGROUND])
     sections = {
@@ -164,13 +156,7 @@ def test_the_control_path_runs_on_its_own_cpus() -> None:
     def run() -> None:
         with stack(sections=sections) as st:
             wait_for(lambda: placed(st), 10, "every thread on its CPUs")
-            status = Collector(st.session, st.keys.follower_status)
-            try:
-                run_id = start_run(st.session, st.keys, status, ahead=0.3, host=st.host)
-                run_end(status, run_id, 60)
-                assert_run_done(st, status.snapshot(), run_id)
-            finally:
-                status.close()
+            short_run_done(st)
 
     run()
 

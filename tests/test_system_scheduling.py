@@ -8,14 +8,7 @@ import os
 import pytest
 
 from shared.scheduling import policy_of
-from tests.system_harness import (
-    Collector,
-    assert_run_done,
-    rerun_if_host_froze,
-    run_end,
-    stack,
-    start_run,
-)
+from tests.system_harness import rerun_if_host_froze, short_run_done, stack
 
 pytestmark = [
     pytest.mark.slow,
@@ -48,10 +41,4 @@ def test_the_control_path_runs_at_real_time_priority() -> None:
         # the follower's background threads (query workers, map watch) run normally
         policies = {os.sched_getscheduler(int(tid)) for tid in os.listdir(f"/proc/{follower}/task")}
         assert policies == {os.SCHED_FIFO, os.SCHED_OTHER}, policies
-        status = Collector(st.session, st.keys.follower_status)
-        try:
-            run_id = start_run(st.session, st.keys, status, ahead=0.3, host=st.host)
-            run_end(status, run_id, 60)
-            assert_run_done(st, status.snapshot(), run_id)
-        finally:
-            status.close()
+        short_run_done(st)
