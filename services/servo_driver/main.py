@@ -7,7 +7,10 @@
   (the follower gets the state while it waits for the next pose, not while it answers one).
   Cycles are at least ``MIN_CYCLE_GAP`` tick periods apart (5 ms by default): commands
   faster than that (a 240-360 Hz motion capture) are merged, the latest one sent when the
-  gap has passed, so the bus is never asked for more than twice ``state_rate`` cycles.
+  gap has passed, so the bus is never asked for more than twice ``state_rate`` cycles. Not
+  on the world's clock (``[time] source = "sim"``, where only the simulated motors run):
+  there the world stops its clock until the command answering its frame arrives, so a
+  command held for the clock to move on would hold the world too.
 - The ``state_rate`` tick (default 100 Hz) runs a cycle only when no command came for
   ``TICK_GRACE`` of its periods, at most ``MAX_STATE_GAP`` (the watchdog, the rate limit
   carrying on), then on every period: ``servo/state`` comes at least every
@@ -157,8 +160,10 @@ def _body(ctx: ServiceContext) -> None:
     next_tick = clock.now()
     seen = 0
     fired = False
-    pending = False  # a command not yet sent (it came within MIN_CYCLE_GAP of the last cycle)
+    pending = False  # a command not yet sent (it came within min_gap of the last cycle)
     last_cycle = -math.inf
+    # a bus to protect runs on wall time; on the world's clock nothing may wait for it to move
+    min_gap = MIN_CYCLE_GAP * period if ctx.cfg.time.source == "monotonic" else 0.0
 
     def cycle(now: float) -> Targets:
         """Send the targets now, read the servos, publish what they measure."""
@@ -172,7 +177,7 @@ def _body(ctx: ServiceContext) -> None:
     ctx.ready()
     try:
         while not ctx.stop.is_set():
-            due = min(next_tick, last_cycle + MIN_CYCLE_GAP * period) if pending else next_tick
+            due = min(next_tick, last_cycle + min_gap) if pending else next_tick
             item = commands.wait_newer(seen, timeout=max(0.0, due - clock.now()))
             now = clock.now()
             if item is not None:
@@ -192,7 +197,7 @@ def _body(ctx: ServiceContext) -> None:
                     )
                 else:
                     pending = True
-            if pending and now - last_cycle >= MIN_CYCLE_GAP * period:
+            if pending and now - last_cycle >= min_gap:
                 cycle(now)
                 pending = fired = False
                 next_tick = now + min(TICK_GRACE * period, MAX_STATE_GAP)
