@@ -42,6 +42,22 @@ from shared.contact_kernels import (
 from shared.kinematics import rotation
 
 
+def _points_over(
+    rng: np.random.Generator, g: Grid, n: int, margin: float, top: float
+) -> np.ndarray:
+    """(n, 3) random points over grid ``g``: x, y from ``margin`` m before its first cell to
+    its last, z in [0, ``top``)."""
+    rows, cols = g.d.shape
+    h = g.resolution
+    return np.column_stack(
+        [
+            rng.uniform(-margin, cols * h, n),
+            rng.uniform(-margin, rows * h, n),
+            rng.uniform(0, top, n),
+        ]
+    )
+
+
 def _grid(rng: np.random.Generator, stepped: bool) -> Grid:
     h = float(rng.choice([0.003, 0.005, 0.01]))
     d = rng.uniform(0.0, 0.1, (40, 50))
@@ -517,11 +533,8 @@ def test_segments_clear_equals_segment_gaps(seed: int, block: int) -> None:
         g = Grid(np.full((60, 70), 0.03), 0.003, (0.0, 0.0))
         g.d[:5, :5] = np.nan
     h = g.resolution
-    rows, cols = g.d.shape
     n = 600
-    a = np.column_stack(
-        [rng.uniform(-0.02, cols * h, n), rng.uniform(-0.02, rows * h, n), rng.uniform(0, 0.12, n)]
-    )
+    a = _points_over(rng, g, n, 0.02, 0.12)
     b = a + np.column_stack(
         [rng.normal(0, 0.08, n), rng.normal(0, 0.08, n), rng.normal(0, 0.03, n)]
     )
@@ -626,11 +639,8 @@ def test_vertical_first_contact_equals_numpy_bit_for_bit(
     rng = np.random.default_rng(900 + seed)
     g = _grid(rng, stepped=seed % 2 == 0)
     h = g.resolution
-    rows, cols = g.d.shape
     n = 300
-    p = np.column_stack(
-        [rng.uniform(-0.02, cols * h, n), rng.uniform(-0.02, rows * h, n), rng.uniform(0, 0.15, n)]
-    )
+    p = _points_over(rng, g, n, 0.02, 0.15)
     ang = rng.uniform(0, 2 * math.pi, n)
     ang[:40] = rng.choice([0.0, 0.5 * math.pi, math.pi, -0.5 * math.pi], 40)  # along the grid
     d = np.column_stack([np.cos(ang), np.sin(ang)])
@@ -871,11 +881,8 @@ def test_cost_terms_equal_numpy_bit_for_bit(seed: int) -> None:
     rng = np.random.default_rng(1300 + seed)
     g = _grid(rng, stepped=seed % 2 == 0)
     h = g.resolution
-    rows, cols = g.d.shape
     n = 400
-    o = np.column_stack(
-        [rng.uniform(-0.05, cols * h, n), rng.uniform(-0.05, rows * h, n), rng.uniform(0, 0.1, n)]
-    )
+    o = _points_over(rng, g, n, 0.05, 0.1)
     yaw, pitch = rng.uniform(-np.pi, np.pi, n), rng.uniform(-0.6, 0.6, n)
     xb = np.column_stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), -np.sin(pitch)])
     o[:40, 0] = g.origin[0] + (np.rint((o[:40, 0] - g.origin[0]) / h) + 0.5) * h  # cell lines

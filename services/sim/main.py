@@ -509,8 +509,9 @@ def _step_world(
         motors.report(js.track_speeds, js.flippers)
         state.update(world, sim_time, lost)
         next_t = ticks.after(next_t, WORLD_PHASE)
-        if time.monotonic() - next_t > STEP_CATCH_UP * ticks.period:
-            next_t = ticks.after(time.monotonic(), WORLD_PHASE)
+        ended = time.monotonic()
+        if ended - next_t > STEP_CATCH_UP * ticks.period:
+            next_t = ticks.after(ended, WORLD_PHASE)
 
 
 def _args(p: argparse.ArgumentParser) -> None:
