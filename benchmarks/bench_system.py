@@ -13,6 +13,7 @@ Starts every service (all-in-one simulation, flat map) on a free port, then:
    tracker bridge killed to a zero command (target 100 ms), measured as the tests do.
 
 Usage: python benchmarks/bench_system.py [--queries 20] [--realtime-priority N] [--cpus 1/0]
+       [--cpu-wakeup-latency US]
 """
 
 from __future__ import annotations
@@ -97,6 +98,22 @@ def _cpus(text: str) -> tuple[list[int], list[int]]:
     return pair
 
 
+def _scheduling_said(args: argparse.Namespace) -> str:
+    """The ``[scheduling]`` settings of this run, in words."""
+    said = [
+        f"SCHED_FIFO {args.realtime_priority}"
+        if args.realtime_priority
+        else "the normal scheduler",
+        "CPUs {} (the rest on {})".format(*(",".join(map(str, c)) for c in args.cpus))
+        if args.cpus
+        else "any CPU",
+    ]
+    if args.cpu_wakeup_latency is not None:
+        us = args.cpu_wakeup_latency
+        said.append("idle CPUs poll" if us == 0 else f"idle CPUs wake within {us} us")
+    return ", ".join(said)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--queries", type=int, default=20)
@@ -115,6 +132,13 @@ def main() -> int:
         help="[scheduling] control_cpus and background_cpus, as comma-separated CPU lists,"
         " e.g. 1/0 (default: the services run on any CPU)",
     )
+    ap.add_argument(
+        "--cpu-wakeup-latency",
+        type=int,
+        metavar="US",
+        help="[scheduling] cpu_wakeup_latency_us: idle CPUs wake within US microseconds while"
+        " the control path runs (0: they poll; needs root; default: the kernel decides)",
+    )
     args = ap.parse_args()
     sections = dict(SECTIONS)
     scheduling: dict[str, object] = {}
@@ -122,6 +146,8 @@ def main() -> int:
         scheduling["realtime_priority"] = args.realtime_priority
     if args.cpus:
         scheduling["control_cpus"], scheduling["background_cpus"] = args.cpus
+    if args.cpu_wakeup_latency is not None:
+        scheduling["cpu_wakeup_latency_us"] = args.cpu_wakeup_latency
     if scheduling:
         sections["scheduling"] = scheduling
     with stack(sections=sections) as st:
@@ -215,6 +241,7 @@ def main() -> int:
         for c in (status, poses, commands, joints, mocaps):
             c.close()
 
+    print(f"scheduling of the control path: {_scheduling_said(args)}")
     print(
         f"run: {final.state if final else '?'} ({final.reason if final else ''}) after "
         f"{t_end - t_follow:.1f} s following, "

@@ -21,6 +21,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from shared.scheduling import CPU_LATENCY_NO_LIMIT_US
 from shared.toml_file import read_toml
 
 __all__ = [
@@ -405,6 +406,15 @@ class SchedulingSettings(_Section):
         " simulated world: its mocap clock only, not its physics)",
     )
 
+    cpu_wakeup_latency_us: int | None = Field(
+        None,
+        ge=0,
+        le=CPU_LATENCY_NO_LIMIT_US,
+        description="the longest an idle CPU may take to wake (us) while the realtime_services"
+        " run: the kernel's CPU latency QoS (/dev/cpu_dma_latency) keeps idle CPUs out of"
+        " deeper sleep; 0: idle CPUs poll, never sleep (power for wake-up time); needs root"
+        " or write access to the device (unset: the kernel decides)",
+    )
     control_cpus: tuple[int, ...] = Field(
         (),
         description="CPUs the realtime_services run on (empty: any), e.g. [1] on a 2-core"

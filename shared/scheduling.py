@@ -21,18 +21,31 @@ later inherit it); the background threads, which call :func:`to_background` when
 go to the background CPUs too. Any user may do this (no privilege), and it helps on its own:
 a pose then never waits for a core the world's physics, a plan or a map check holds, nor
 meets a cold cache on another core. A CPU this process may not use is refused at start.
+
+With ``[scheduling] cpu_wakeup_latency_us = N`` the same services ask the kernel, for as long
+as they run, to keep every CPU's wake-up latency at most N us (its CPU latency QoS:
+:func:`hold_cpu_latency`): idle CPUs then stay out of the sleep states that take longer to
+leave (a laptop's deep C-states, a virtual machine's halted vCPUs), so a pose does not wait
+for a sleeping core at every hop; 0 has idle CPUs poll. It costs power, and needs root or
+write access to ``/dev/cpu_dma_latency``; a service that cannot have it refuses to start.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import struct
 from collections.abc import Iterable, Iterator
+from typing import BinaryIO
 
 __all__ = [
+    "CPU_LATENCY_DEVICE",
+    "CPU_LATENCY_NO_LIMIT_US",
     "SchedulingError",
     "background_cpus",
+    "cpu_latency_now",
     "drop_realtime",
+    "hold_cpu_latency",
     "is_realtime",
     "pin",
     "policy_of",
@@ -45,6 +58,10 @@ _background: frozenset[int] = frozenset()  # CPUs of to_background's threads (em
 # the CPUs this process could run on before anything pinned it (a pinned thread's own
 # affinity no longer shows the others)
 _ALLOWED = frozenset(os.sched_getaffinity(0))
+
+
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"  # the kernel's CPU latency QoS, for user space
+CPU_LATENCY_NO_LIMIT_US = 2_000_000_000  # what the device reads with no request held
 
 
 class SchedulingError(RuntimeError):
@@ -139,3 +156,43 @@ def to_background() -> None:
     drop_realtime()
     if _background:
         os.sched_setaffinity(0, _background)
+
+
+def hold_cpu_latency(us: int, device: str = CPU_LATENCY_DEVICE) -> BinaryIO:
+    """Ask the kernel to keep every CPU's wake-up latency at most ``us`` microseconds, for as
+    long as the returned file stays open: closing it, or this process ending, withdraws the
+    request (the kernel's CPU latency QoS, ``Documentation/power/pm_qos_interface.rst``: the
+    request is a native 32-bit integer written to ``device``; the strictest of all held
+    requests applies). SchedulingError, saying how to allow it, when ``device`` cannot be
+    opened for writing."""
+    if not 0 <= us <= CPU_LATENCY_NO_LIMIT_US:
+        raise ValueError(f"CPU wake-up latency must be 0..{CPU_LATENCY_NO_LIMIT_US} us, got {us}")
+    try:
+        # never created (O_CREAT): a kernel without the device gets no file of that name
+        fd = os.open(device, os.O_WRONLY | os.O_CLOEXEC)
+    except PermissionError:
+        raise SchedulingError(
+            f"cannot hold the CPU wake-up latency at {us} us: writing {device} needs root, or"
+            ' a udev rule giving this user\'s group write access (KERNEL=="cpu_dma_latency",'
+            ' GROUP="<group>", MODE="0660"); or leave [scheduling] cpu_wakeup_latency_us unset'
+        ) from None
+    except FileNotFoundError:
+        raise SchedulingError(
+            f"cannot hold the CPU wake-up latency at {us} us: {device} does not exist (a kernel"
+            " without CPU latency QoS); leave [scheduling] cpu_wakeup_latency_us unset"
+        ) from None
+    f = os.fdopen(fd, "wb", buffering=0)  # held open: that is the request
+    try:
+        f.write(struct.pack("=i", us))
+    except BaseException:
+        f.close()
+        raise
+    return f
+
+
+def cpu_latency_now(device: str = CPU_LATENCY_DEVICE) -> int:
+    """The CPU wake-up latency the kernel holds now (us): the strictest request held, or
+    :data:`CPU_LATENCY_NO_LIMIT_US` when there is none (reading needs what writing does)."""
+    with open(device, "rb") as f:
+        (us,) = struct.unpack("=i", f.read(4))
+    return int(us)

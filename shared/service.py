@@ -44,7 +44,14 @@ from shared.deployment import (
     load_deployment,
 )
 from shared.keys import Keys
-from shared.scheduling import SchedulingError, background_cpus, pin, take_realtime, to_background
+from shared.scheduling import (
+    SchedulingError,
+    background_cpus,
+    hold_cpu_latency,
+    pin,
+    take_realtime,
+    to_background,
+)
 from shared.security import security_settings
 
 __all__ = [
@@ -350,6 +357,30 @@ def run_service(
             log.error("%s", exc)
             return EXIT_RUNTIME
         log.info("SCHED_FIFO priority %d", sched.realtime_priority)
+    latency_request = None  # held open while the service runs: the request is the open file
+    if sched.cpu_wakeup_latency_us is not None and name in sched.realtime_services:
+        try:
+            latency_request = hold_cpu_latency(sched.cpu_wakeup_latency_us)
+        except SchedulingError as exc:
+            log.error("%s", exc)
+            return EXIT_RUNTIME
+        log.info("CPU wake-up latency held at <= %d us", sched.cpu_wakeup_latency_us)
+    try:
+        return _run_session(name, cfg, conf, body, log)
+    finally:
+        if latency_request is not None:
+            latency_request.close()
+
+
+def _run_session(
+    name: str,
+    cfg: DeploymentConfig,
+    conf: zenoh.Config,
+    body: Callable[[ServiceContext], None],
+    log: logging.Logger,
+) -> int:
+    """The rest of :func:`run_service`: CPUs, signals, the session, the body."""
+    sched = cfg.scheduling
     if sched.control_cpus or sched.background_cpus:
         control = name in sched.realtime_services
         try:
