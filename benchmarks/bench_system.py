@@ -43,6 +43,11 @@ from shared.messages import (  # noqa: E402
     ServoCommand,
     StopRequest,
 )
+from shared.scheduling import (  # noqa: E402
+    CPU_LATENCY_DEVICE,
+    CPU_LATENCY_NO_LIMIT_US,
+    cpu_latency_now,
+)
 from tests.system_harness import Collector, stack, wait_for  # noqa: E402
 from tests.test_system_faults import _first_zero_after  # noqa: E402
 
@@ -184,6 +189,8 @@ def main() -> int:
         )
         run_id = _execute(st, status, args.length)
         t_follow = time.monotonic()
+        # what the kernel holds while the services run (the strictest request of any process)
+        latency_held = cpu_latency_now() if os.access(CPU_LATENCY_DEVICE, os.R_OK) else None
 
         def done() -> bool:
             s = _status(status)
@@ -242,6 +249,11 @@ def main() -> int:
             c.close()
 
     print(f"scheduling of the control path: {_scheduling_said(args)}")
+    if latency_held is not None:
+        print(
+            "  the kernel's CPU wake-up latency during the run: "
+            + (f"<= {latency_held} us" if latency_held < CPU_LATENCY_NO_LIMIT_US else "no limit")
+        )
     print(
         f"run: {final.state if final else '?'} ({final.reason if final else ''}) after "
         f"{t_end - t_follow:.1f} s following, "
@@ -252,6 +264,11 @@ def main() -> int:
         f"  max {period_ms.max():6.2f} ms   target: p99 within 1 ms of 10 ms "
         f"-> {'met' if abs(pct(period_ms, 99) - 10) <= 1 else 'MISSED'}"
     )
+    if abs(pct(period_ms, 99) - 10) > 1 and not (args.realtime_priority and latency_held == 0):
+        print(
+            "  (the real-time configuration: --realtime-priority 20 --cpu-wakeup-latency 0;"
+            " README, 'Real-time scheduling', and compose/robot.toml)"
+        )
     for name, per in stages.items():
         print(
             f"  {name + ' period':<20}p50 {pct(per, 50):6.2f} ms  p99 {pct(per, 99):6.2f} ms"

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import stat
 import struct
 from collections.abc import Iterable, Iterator
 from typing import BinaryIO
@@ -65,7 +66,8 @@ CPU_LATENCY_NO_LIMIT_US = 2_000_000_000  # what the device reads with no request
 
 
 class SchedulingError(RuntimeError):
-    """The real-time priority could not be taken; the message says how to allow it."""
+    """A scheduling setting (the real-time priority, the CPUs, the CPU wake-up latency) could
+    not be had; the message says how to allow it."""
 
 
 def take_realtime(priority: int) -> None:
@@ -158,36 +160,59 @@ def to_background() -> None:
         os.sched_setaffinity(0, _background)
 
 
-def hold_cpu_latency(us: int, device: str = CPU_LATENCY_DEVICE) -> BinaryIO:
+def hold_cpu_latency(
+    us: int, device: str = CPU_LATENCY_DEVICE, *, require_device: bool = True
+) -> BinaryIO:
     """Ask the kernel to keep every CPU's wake-up latency at most ``us`` microseconds, for as
     long as the returned file stays open: closing it, or this process ending, withdraws the
     request (the kernel's CPU latency QoS, ``Documentation/power/pm_qos_interface.rst``: the
     request is a native 32-bit integer written to ``device``; the strictest of all held
-    requests applies). SchedulingError, saying how to allow it, when ``device`` cannot be
-    opened for writing."""
+    requests applies). The file is not inherited across exec (a spawned process holds no
+    request), but a plain ``fork`` shares it, and the request then lasts until both close it.
+    SchedulingError, saying how to allow it, when ``device`` cannot be opened for writing or
+    (``require_device``) is not a character device: an ordinary file of that name, as a
+    shell's ``echo 0 > /dev/cpu_dma_latency`` leaves in a container's ``/dev``, holds
+    nothing."""
     if not 0 <= us <= CPU_LATENCY_NO_LIMIT_US:
         raise ValueError(f"CPU wake-up latency must be 0..{CPU_LATENCY_NO_LIMIT_US} us, got {us}")
+    cannot = f"cannot hold the CPU wake-up latency at {us} us:"
+    unset = "or leave [scheduling] cpu_wakeup_latency_us unset"
     try:
-        # never created (O_CREAT): a kernel without the device gets no file of that name
-        fd = os.open(device, os.O_WRONLY | os.O_CLOEXEC)
+        # never created (no O_CREAT): a kernel without the device gets no file of that name
+        fd = _open_device(device, os.O_WRONLY | os.O_CLOEXEC)
     except PermissionError:
         raise SchedulingError(
-            f"cannot hold the CPU wake-up latency at {us} us: writing {device} needs root, or"
-            ' a udev rule giving this user\'s group write access (KERNEL=="cpu_dma_latency",'
-            ' GROUP="<group>", MODE="0660"); or leave [scheduling] cpu_wakeup_latency_us unset'
+            f"{cannot} writing {device} needs root, or a udev rule giving this user's group"
+            ' write access (KERNEL=="cpu_dma_latency", GROUP="<group>", MODE="0660"); in a'
+            f" container, the device passed in (docker --device {CPU_LATENCY_DEVICE}); {unset}"
         ) from None
     except FileNotFoundError:
         raise SchedulingError(
-            f"cannot hold the CPU wake-up latency at {us} us: {device} does not exist (a kernel"
-            " without CPU latency QoS); leave [scheduling] cpu_wakeup_latency_us unset"
+            f"{cannot} {device} does not exist (a kernel without CPU latency QoS, or a"
+            f" container the device was not passed to: docker --device {CPU_LATENCY_DEVICE});"
+            f" {unset}"
         ) from None
+    except OSError as exc:
+        raise SchedulingError(f"{cannot} opening {device}: {exc.strerror}; {unset}") from None
     f = os.fdopen(fd, "wb", buffering=0)  # held open: that is the request
     try:
-        f.write(struct.pack("=i", us))
+        if require_device and not stat.S_ISCHR(os.fstat(fd).st_mode):
+            raise SchedulingError(
+                f"{cannot} {device} is not the kernel's character device (an ordinary file"
+                f" of that name holds nothing); {unset}"
+            )
+        try:
+            f.write(struct.pack("=i", us))
+        except OSError as exc:
+            raise SchedulingError(f"{cannot} writing {device}: {exc.strerror}; {unset}") from None
     except BaseException:
         f.close()
         raise
     return f
+
+
+# how hold_cpu_latency opens the device (a test's seam: refusals without patching os itself)
+_open_device = os.open
 
 
 def cpu_latency_now(device: str = CPU_LATENCY_DEVICE) -> int:

@@ -26,16 +26,27 @@ ON_THE_DEVICE = pytest.mark.skipif(
 )
 
 
-def test_the_request_is_a_native_32_bit_integer_held_until_closed(tmp_path: Path) -> None:
+def test_the_request_is_written_as_one_native_32_bit_integer(tmp_path: Path) -> None:
+    """What the kernel reads as a binary request (any other length it parses as hex); that
+    the request lasts while the file is open is the kernel's, tested on the device below."""
     dev = tmp_path / "latency"
     dev.write_bytes(b"")
-    f = hold_cpu_latency(123, device=str(dev))
+    f = hold_cpu_latency(123, device=str(dev), require_device=False)
     try:
         assert not f.closed
         assert dev.read_bytes() == struct.pack("=i", 123)
     finally:
         f.close()
-    assert cpu_latency_now(str(dev)) == 123
+
+
+def test_an_ordinary_file_in_the_device_s_place_is_refused(tmp_path: Path) -> None:
+    """``echo 0 > /dev/cpu_dma_latency`` in a container's /dev leaves a file that holds
+    nothing: the service must not say it holds the latency."""
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"0\n")
+    with pytest.raises(SchedulingError, match="not the kernel's character device"):
+        hold_cpu_latency(0, device=str(dev))
+    assert dev.read_bytes() == b"0\n"  # nothing written to it
 
 
 def test_out_of_range_latencies_are_refused(tmp_path: Path) -> None:
@@ -58,14 +69,37 @@ def test_a_missing_device_is_refused_by_name(tmp_path: Path) -> None:
     assert not missing.exists()  # not created in its place
 
 
-def test_no_write_access_says_how_to_allow_it(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_other_errors_are_refusals_too(monkeypatch: pytest.MonkeyPatch) -> None:
     def refused(path: str, flags: int) -> int:
-        raise PermissionError(13, "Permission denied", path)
+        raise OSError(6, "No such device or address", path)
 
-    monkeypatch.setattr("shared.scheduling.os.open", refused)
-    with pytest.raises(SchedulingError, match="needs root, or a udev rule") as info:
+    monkeypatch.setattr("shared.scheduling._open_device", refused)
+    with pytest.raises(SchedulingError, match="opening /dev/cpu_dma_latency: No such device"):
         hold_cpu_latency(0)
-    assert 'KERNEL=="cpu_dma_latency"' in str(info.value)
+
+
+@ON_THE_DEVICE
+def test_no_write_access_says_how_to_allow_it() -> None:
+    """As a user without the right (nobody, from root: setpriv, util-linux), the real
+    refusal of the real device."""
+    code = """
+from shared.scheduling import SchedulingError, hold_cpu_latency
+try:
+    hold_cpu_latency(0)
+except SchedulingError as exc:
+    print(exc)
+"""
+    r = subprocess.run(
+        ["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups"]
+        + [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, "PYTHONPATH": os.getcwd()},
+    )
+    assert r.returncode == 0, r.stderr
+    assert "at 0 us: writing /dev/cpu_dma_latency needs root, or a udev rule" in r.stdout
+    assert 'KERNEL=="cpu_dma_latency"' in r.stdout and "docker --device" in r.stdout
 
 
 def test_a_service_that_cannot_hold_it_refuses_to_start() -> None:
