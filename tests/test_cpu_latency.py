@@ -80,18 +80,22 @@ def test_other_errors_are_refusals_too(monkeypatch: pytest.MonkeyPatch) -> None:
 
 @ON_THE_DEVICE
 def test_no_write_access_says_how_to_allow_it() -> None:
-    """As a user without the right (nobody, from root: setpriv, util-linux), the real
-    refusal of the real device."""
+    """The real refusal of the real device, for a user without the right: a child that has
+    imported the code as root becomes nobody (setuid drops root's capabilities), then asks."""
     code = """
+import os, pwd
 from shared.scheduling import SchedulingError, hold_cpu_latency
+nobody = pwd.getpwnam("nobody")
+os.setgroups([])
+os.setgid(nobody.pw_gid)
+os.setuid(nobody.pw_uid)
 try:
     hold_cpu_latency(0)
 except SchedulingError as exc:
     print(exc)
 """
     r = subprocess.run(
-        ["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups"]
-        + [sys.executable, "-c", code],
+        [sys.executable, "-c", code],
         capture_output=True,
         text=True,
         timeout=60,
