@@ -248,6 +248,7 @@ def main() -> int:
         for c in (status, poses, commands, joints, mocaps):
             c.close()
 
+    period_met = abs(pct(period_ms, 99) - 10) <= 1
     print(f"scheduling of the control path: {_scheduling_said(args)}")
     if latency_held is not None:
         print(
@@ -262,9 +263,9 @@ def main() -> int:
     print(
         f"command period      p50 {pct(period_ms, 50):6.2f} ms  p99 {pct(period_ms, 99):6.2f} ms"
         f"  max {period_ms.max():6.2f} ms   target: p99 within 1 ms of 10 ms "
-        f"-> {'met' if abs(pct(period_ms, 99) - 10) <= 1 else 'MISSED'}"
+        f"-> {'met' if period_met else 'MISSED'}"
     )
-    if abs(pct(period_ms, 99) - 10) > 1 and not (args.realtime_priority and latency_held == 0):
+    if not period_met and not (args.realtime_priority and latency_held == 0):
         print(
             "  (the real-time configuration: --realtime-priority 20 --cpu-wakeup-latency 0;"
             " README, 'Real-time scheduling', and compose/robot.toml)"

@@ -60,7 +60,7 @@ def test_the_clock_sends_on_its_ticks_frames_held_back_by_whole_ticks(latency_ti
     import time
     from types import SimpleNamespace
 
-    from services.sim.main import Mocap, _publish_on_ticks
+    from services.sim.main import Mocap, Pacer, _publish_on_ticks
 
     dt = 0.05
     sent: dict[str, list[float]] = {"mocap": [], "joints": []}
@@ -85,7 +85,7 @@ def test_the_clock_sends_on_its_ticks_frames_held_back_by_whole_ticks(latency_ti
     mocap = Mocap(0.0, 0.0, latency_ticks * dt, seed=0)
     t = threading.Thread(
         target=_publish_on_ticks,
-        args=(ctx, state, mocap, Pub("mocap"), Pub("joints"), dt),
+        args=(ctx, state, mocap, Pub("mocap"), Pub("joints"), Pacer(dt)),
         daemon=True,
     )
     t.start()

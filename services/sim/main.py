@@ -181,7 +181,7 @@ def _run(ctx: ServiceContext, world: World, robot: RobotModel, source: str, wher
     ticks = Pacer(1.0 / sc.rate)  # the clock's schedule; the world steps between its ticks
     clock = threading.Thread(
         target=_publish_on_ticks,
-        args=(ctx, state, mocap, pub_mocap, pub_joints, 1.0 / sc.rate, natnet, ticks),
+        args=(ctx, state, mocap, pub_mocap, pub_joints, ticks, natnet),
         name="sim-clock",
         daemon=True,
     )
@@ -308,18 +308,17 @@ def _publish_on_ticks(
     mocap: Mocap,
     pub_mocap: zenoh.Publisher,
     pub_joints: zenoh.Publisher,
-    dt: float,
+    pacer: Pacer,
     natnet: _NatNet | None = None,
-    pacer: Pacer | None = None,
 ) -> None:
-    """Every ``dt`` s on the clock: the mocap frame and the joint state, whatever a world step
+    """On every tick of ``pacer`` (its ``period`` s; the schedule the world's stepping
+    shares): the mocap frame and the joint state, whatever a world step
     costs (the world is stepped on another thread; a slow step delays the world, not the
     streams). Each tick's messages are made ``FRAME_LEAD`` s before it (at most half a
     period; the frame captured then) and sent on it, so their period is the clock's, not
     the clock thread's work. ``[sim] mocap_latency`` holds a frame back by whole ticks: it
-    is sent on the first tick at least that long after its own. ``pacer``: the schedule to
-    tick on (None: a new one of period ``dt``), shared with the world's stepping."""
-    pacer = Pacer(dt) if pacer is None else pacer
+    is sent on the first tick at least that long after its own."""
+    dt = pacer.period
     lead = min(FRAME_LEAD, 0.5 * dt)
     while not ctx.stop.is_set():
         late = pacer.next(ctx.stop, lead=lead)

@@ -42,7 +42,7 @@ from shared.elevation import ElevationMap
 from shared.inflation import inflate_map
 from shared.maps import load_map
 from shared.robot import RobotModel, load_robot
-from shared.scheduling import drop_realtime, spawning_background
+from shared.scheduling import spawning_background
 from shared.service import setup_logging
 
 log = logging.getLogger("flipper.sim")
@@ -108,7 +108,6 @@ def _serve(conn: Connection, sc: SimConfig, log_level: int) -> None:
     parent goes away."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    drop_realtime()  # ProcessWorld starts it as background work already; so it stays
     setup_logging(logging.getLevelName(log_level))
     try:
         robot = load_robot(sc.robot)
